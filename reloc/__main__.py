@@ -1,0 +1,3 @@
+from reloc.cli.main import main
+
+main()
