@@ -1,0 +1,362 @@
+"""Reading and writing the TUM RGB-D benchmark's text formats, and associating them.
+
+Formats (https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats)
+------------------------------------------------------------------------
+* ``rgb.txt`` / ``depth.txt``: ``timestamp filename`` per line (2 columns).
+* ``groundtruth.txt``: ``timestamp tx ty tz qx qy qz qw`` per line (8 columns):
+  the pose of the camera's optical centre in the world (motion-capture) frame,
+  i.e. ``t_world_cam`` and the rotation ``R_world_cam`` as a unit quaternion in
+  scalar-last (x, y, z, w) order.
+* Lines starting with ``#`` are comments; blank lines are ignored.
+
+The readers are strict: every problem raises ``FormatError`` naming the file, the
+line number, the column count and the offending token. Timestamps must increase
+strictly. Quaternions within ``QUAT_NORM_TOL`` of unit length are normalised;
+others are rejected. q and -q are the same rotation; we keep the sign as read.
+
+Association (``load_sequence``): every colour frame is paired with the nearest
+depth frame within ``max_dt_s`` (default 0.02 s), and gets a ground-truth pose
+interpolated between the two bracketing samples (linear translation, slerp
+rotation) when both lie within ``max_dt_s`` of it; otherwise it has no pose.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO, Union
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from reloc.errors import FormatError, SequenceError
+
+logger = logging.getLogger(__name__)
+
+PathOrHandle = Union[str, Path, TextIO]
+
+DEFAULT_MAX_DT_S = 0.02
+QUAT_NORM_TOL = 0.01  # |‖q‖ - 1| above this is an error, below it q is normalised
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Timestamped poses ``t_world_cam``.
+
+    timestamps_s: (N,) float64, strictly increasing; positions_xyz: (N, 3) float64
+    metres; quats_xyzw: (N, 4) float64 unit quaternions of R_world_cam.
+    """
+
+    timestamps_s: np.ndarray
+    positions_xyz: np.ndarray
+    quats_xyzw: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.timestamps_s)
+
+    @property
+    def poses_tum(self) -> np.ndarray:
+        """(N, 7) rows tx ty tz qx qy qz qw."""
+        return np.hstack([self.positions_xyz, self.quats_xyzw])
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One colour frame of a sequence.
+
+    index: position in rgb.txt (0-based, among data rows); rgb / depth: paths
+    relative to the sequence folder (depth None when no depth frame is close
+    enough); t_world_cam: (7,) tx ty tz qx qy qz qw or None without ground truth.
+    """
+
+    index: int
+    timestamp_s: float
+    rgb: str
+    depth: str | None
+    depth_timestamp_s: float | None
+    t_world_cam: np.ndarray | None
+
+
+@dataclass
+class Sequence:
+    """A TUM RGB-D sequence folder with its frames associated."""
+
+    root: Path
+    frames: list[Frame]
+    groundtruth: Trajectory
+    max_dt_s: float
+    n_depth: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.root.resolve().name
+
+    def path(self, relative: str) -> Path:
+        return self.root / relative
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _open_text(source: PathOrHandle) -> tuple[TextIO, str, bool]:
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        try:
+            return open(path, encoding="utf-8", errors="strict", newline=None), str(path), True
+        except FileNotFoundError:
+            raise SequenceError("file not found", where=path) from None
+        except IsADirectoryError:
+            raise SequenceError("is a folder, expected a text file", where=path) from None
+        except OSError as exc:
+            raise SequenceError(f"cannot read: {exc.strerror}", where=path) from None
+    name = getattr(source, "name", None)
+    return source, str(name) if isinstance(name, str) else "<stream>", False
+
+
+def _rows(source: PathOrHandle, n_cols: int, what: str) -> Iterator[tuple[str, int, list[str]]]:
+    handle, name, owned = _open_text(source)
+    try:
+        lineno = 0
+        while True:
+            try:
+                raw = handle.readline()
+            except UnicodeDecodeError:
+                raise FormatError(f"not UTF-8 text after line {lineno}", where=name) from None
+            if not raw:
+                break
+            lineno += 1
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            tokens = line.split()
+            if len(tokens) != n_cols:
+                raise FormatError(
+                    f"expected {n_cols} columns ({what}), found {len(tokens)}: {line[:80]!r}",
+                    where=f"{name}:{lineno}",
+                )
+            yield name, lineno, tokens
+    finally:
+        if owned:
+            handle.close()
+
+
+def _float(token: str, name: str, lineno: int, column: int, what: str) -> float:
+    try:
+        value = float(token)
+    except ValueError:
+        raise FormatError(
+            f"column {column} ({what}) is not a number: {token!r}", where=f"{name}:{lineno}"
+        ) from None
+    if not math.isfinite(value):
+        raise FormatError(
+            f"column {column} ({what}) is not finite: {token!r}", where=f"{name}:{lineno}"
+        )
+    return value
+
+
+def _check_increasing(stamps: list[float], lines: list[int], name: str) -> None:
+    for i in range(1, len(stamps)):
+        if stamps[i] <= stamps[i - 1]:
+            kind = "duplicate" if stamps[i] == stamps[i - 1] else "decreasing"
+            raise FormatError(
+                f"{kind} timestamp {stamps[i]!r} (previous row: {stamps[i - 1]!r}); "
+                "timestamps must increase", where=f"{name}:{lines[i]}",
+            )
+
+
+def read_file_list(source: PathOrHandle) -> tuple[np.ndarray, list[str]]:
+    """Read ``rgb.txt`` / ``depth.txt``: returns timestamps_s (N,) float64 and file names."""
+    stamps: list[float] = []
+    names: list[str] = []
+    lines: list[int] = []
+    name = "<stream>"
+    for name, lineno, tokens in _rows(source, 2, "timestamp filename"):
+        stamps.append(_float(tokens[0], name, lineno, 1, "timestamp"))
+        names.append(tokens[1])
+        lines.append(lineno)
+    _check_increasing(stamps, lines, name)
+    return np.asarray(stamps, dtype=np.float64), names
+
+
+def read_trajectory(source: PathOrHandle) -> Trajectory:
+    """Read a TUM trajectory (``groundtruth.txt`` or an estimate)."""
+    cols = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+    data: list[list[float]] = []
+    lines: list[int] = []
+    name = "<stream>"
+    for name, lineno, tokens in _rows(source, 8, "timestamp tx ty tz qx qy qz qw"):
+        row = [_float(tok, name, lineno, i + 1, cols[i]) for i, tok in enumerate(tokens)]
+        norm = math.sqrt(sum(v * v for v in row[4:8]))
+        if abs(norm - 1.0) > QUAT_NORM_TOL:
+            raise FormatError(
+                f"quaternion (qx qy qz qw) has norm {norm:.4g}, expected 1 "
+                f"(tolerance {QUAT_NORM_TOL})", where=f"{name}:{lineno}",
+            )
+        row[4:8] = [v / norm for v in row[4:8]]
+        data.append(row)
+        lines.append(lineno)
+    _check_increasing([r[0] for r in data], lines, name)
+    arr = np.asarray(data, dtype=np.float64).reshape(-1, 8)
+    return Trajectory(arr[:, 0].copy(), arr[:, 1:4].copy(), arr[:, 4:8].copy())
+
+
+def write_trajectory(
+    target: PathOrHandle,
+    timestamps_s: np.ndarray,
+    positions_xyz: np.ndarray,
+    quats_xyzw: np.ndarray,
+    header: str | None = None,
+) -> None:
+    """Write a TUM trajectory file: ``timestamp tx ty tz qx qy qz qw`` per line."""
+    ts = np.asarray(timestamps_s, dtype=np.float64).reshape(-1)
+    pos = np.asarray(positions_xyz, dtype=np.float64).reshape(-1, 3)
+    quat = np.asarray(quats_xyzw, dtype=np.float64).reshape(-1, 4)
+    if not (len(ts) == len(pos) == len(quat)):
+        raise ValueError("timestamps, positions and quaternions differ in length")
+    buf = io.StringIO()
+    if header:
+        for line in header.splitlines():
+            buf.write(f"# {line}\n")
+    buf.write("# timestamp tx ty tz qx qy qz qw\n")
+    for t, p, q in zip(ts, pos, quat):
+        buf.write(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} "
+                  f"{q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}\n")
+    if isinstance(target, (str, Path)):
+        Path(target).write_text(buf.getvalue(), encoding="utf-8")
+    else:
+        target.write(buf.getvalue())
+
+
+# ------------------------------------------------------------------------ association
+
+
+def nearest_within(stamps_s: np.ndarray, queries_s: np.ndarray, max_dt_s: float) -> np.ndarray:
+    """Index of the nearest element of sorted ``stamps_s`` for each query, -1 if > max_dt_s."""
+    stamps_s = np.asarray(stamps_s, dtype=np.float64)
+    queries_s = np.asarray(queries_s, dtype=np.float64)
+    if len(stamps_s) == 0:
+        return np.full(len(queries_s), -1, dtype=np.int64)
+    right = np.clip(np.searchsorted(stamps_s, queries_s), 0, len(stamps_s) - 1)
+    left = np.clip(right - 1, 0, len(stamps_s) - 1)
+    d_left = np.abs(queries_s - stamps_s[left])
+    d_right = np.abs(stamps_s[right] - queries_s)
+    best = np.where(d_left <= d_right, left, right)
+    dist = np.minimum(d_left, d_right)
+    return np.where(dist <= max_dt_s, best, -1).astype(np.int64)
+
+
+def interpolate_poses(
+    traj: Trajectory, queries_s: np.ndarray, max_dt_s: float = DEFAULT_MAX_DT_S
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at ``queries_s`` by interpolation between the bracketing samples.
+
+    A query gets a pose only if the samples just before and just after it (or
+    one exactly at it) lie within ``max_dt_s``. Translation is linear, rotation
+    is slerp. Returns poses (M, 7) tx ty tz qx qy qz qw (NaN where invalid) and
+    valid (M,) bool.
+    """
+    q = np.asarray(queries_s, dtype=np.float64).reshape(-1)
+    out = np.full((len(q), 7), np.nan)
+    valid = np.zeros(len(q), dtype=bool)
+    ts = traj.timestamps_s
+    if len(ts) == 0 or len(q) == 0:
+        return out, valid
+    hi = np.searchsorted(ts, q, side="left")  # ts[hi-1] < q <= ts[hi]
+    exact = (hi < len(ts)) & (ts[np.minimum(hi, len(ts) - 1)] == q)
+    inside = (hi > 0) & (hi < len(ts))
+    lo = np.clip(hi - 1, 0, len(ts) - 1)
+    hi_c = np.clip(hi, 0, len(ts) - 1)
+    ok = inside & (q - ts[lo] <= max_dt_s) & (ts[hi_c] - q <= max_dt_s)
+    for i in np.flatnonzero(exact):
+        j = hi[i]
+        out[i, :3] = traj.positions_xyz[j]
+        out[i, 3:] = traj.quats_xyzw[j]
+        valid[i] = True
+    todo = np.flatnonzero(ok & ~exact)
+    if len(todo):
+        a, b = lo[todo], hi_c[todo]
+        w = (q[todo] - ts[a]) / (ts[b] - ts[a])
+        out[todo, :3] = traj.positions_xyz[a] + w[:, None] * (
+            traj.positions_xyz[b] - traj.positions_xyz[a]
+        )
+        rots = Rotation.from_quat(traj.quats_xyzw)
+        for k, (ia, ib, wk) in enumerate(zip(a, b, w)):
+            slerp = Slerp([0.0, 1.0], rots[[ia, ib]])
+            quat = slerp([wk]).as_quat()[0]
+            # keep the hemisphere of the earlier sample so signs stay continuous
+            if np.dot(quat, traj.quats_xyzw[ia]) < 0:
+                quat = -quat
+            out[todo[k], 3:] = quat
+        valid[todo] = True
+    return out, valid
+
+
+def load_sequence(
+    root: str | Path, max_dt_s: float = DEFAULT_MAX_DT_S, check_files: bool = True
+) -> Sequence:
+    """Read and associate a TUM RGB-D sequence folder.
+
+    Every colour frame of rgb.txt becomes a ``Frame`` (in file order). Frames
+    without depth or pose stay in the list (with ``depth``/``t_world_cam`` None)
+    so that indices match rgb.txt; ``Sequence.dropped`` counts them by reason.
+    """
+    root = Path(root)
+    if not root.exists():
+        raise SequenceError("sequence folder not found", where=root)
+    if not root.is_dir():
+        raise SequenceError("not a folder", where=root, hint="pass a TUM RGB-D sequence folder")
+    for required in ("rgb.txt", "depth.txt", "groundtruth.txt"):
+        if not (root / required).is_file():
+            raise SequenceError(
+                f"{required} is missing", where=root,
+                hint="a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt",
+            )
+    if not (max_dt_s > 0 and math.isfinite(max_dt_s)):
+        raise SequenceError(f"max_dt must be a positive number of seconds, got {max_dt_s}")
+    rgb_ts, rgb_names = read_file_list(root / "rgb.txt")
+    depth_ts, depth_names = read_file_list(root / "depth.txt")
+    gt = read_trajectory(root / "groundtruth.txt")
+    if len(rgb_ts) == 0:
+        raise SequenceError("rgb.txt lists no frames", where=root / "rgb.txt")
+    if len(gt) == 0:
+        raise SequenceError("groundtruth.txt has no poses", where=root / "groundtruth.txt")
+    if check_files:
+        for list_name, names in (("rgb.txt", rgb_names), ("depth.txt", depth_names)):
+            for rel in names:
+                if not (root / rel).is_file():
+                    raise SequenceError(
+                        f"{rel} is listed in {list_name} but missing on disk", where=root / rel
+                    )
+    depth_idx = nearest_within(depth_ts, rgb_ts, max_dt_s)
+    poses, valid = interpolate_poses(gt, rgb_ts, max_dt_s)
+    if not valid.any():
+        raise SequenceError(
+            f"no colour frame has ground truth within {max_dt_s} s", where=root / "groundtruth.txt",
+            hint="check that rgb.txt and groundtruth.txt come from the same recording, "
+            "or raise --max-dt",
+        )
+    frames = []
+    for i, (t, name) in enumerate(zip(rgb_ts, rgb_names)):
+        j = int(depth_idx[i])
+        frames.append(Frame(
+            index=i, timestamp_s=float(t), rgb=name,
+            depth=depth_names[j] if j >= 0 else None,
+            depth_timestamp_s=float(depth_ts[j]) if j >= 0 else None,
+            t_world_cam=poses[i].copy() if valid[i] else None,
+        ))
+    dropped = {
+        "no_depth": int((depth_idx < 0).sum()),
+        "no_groundtruth": int((~valid).sum()),
+    }
+    logger.info(
+        "%s: %d colour frames, %d depth frames, %d without depth within %.3f s, "
+        "%d without ground truth", root, len(frames), len(depth_ts), dropped["no_depth"],
+        max_dt_s, dropped["no_groundtruth"],
+    )
+    return Sequence(root=root, frames=frames, groundtruth=gt, max_dt_s=max_dt_s,
+                    n_depth=len(depth_ts), dropped=dropped)
