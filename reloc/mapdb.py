@@ -400,3 +400,31 @@ def read_map(path: str | Path, load_index: bool = True) -> MapData:
         raise MapError("map has no frames", where=path,
                        hint="rebuild it from a sequence with depth and ground truth")
     return data
+
+
+def map_summary(path: str | Path) -> dict[str, Any]:
+    """A JSON-ready description of a map (for ``reloc info``)."""
+    data = read_map(path, load_index=True)
+    counts = np.diff(data.feature_offsets)
+    return {
+        "path": str(path),
+        "format_version": data.format_version,
+        "reloc_version": data.reloc_version,
+        "created_utc": data.created_utc,
+        "sequence_name": data.sequence_name,
+        "sequence_dir": data.sequence_dir,
+        "max_dt_s": data.max_dt_s,
+        "n_frames": data.n_frames,
+        "n_heldout": len(data.heldout),
+        "holdout_every": data.holdout_every,
+        "holdout_offset": data.holdout_offset,
+        "n_features": int(counts.sum()),
+        "n_features_with_depth": int(np.isfinite(data.features.depth_m).sum()),
+        "features_per_frame": {"min": int(counts.min()), "mean": float(counts.mean()),
+                               "max": int(counts.max())},
+        "orb_config": data.orb_config.name,
+        "camera": data.camera.to_dict(),
+        "index_kind": data.index_kind,
+        "size_bytes": Path(path).stat().st_size,
+        "build": data.build,
+    }

@@ -1,0 +1,1 @@
+"""The click layer of reloc, installed as ``reloc.cli``."""

@@ -1,0 +1,154 @@
+"""The reloc subcommands. Each parses options, calls one library function and prints."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import click
+
+from reloc.camera import PRESETS
+from reloc.cli.main import cli, configure_logging, human_bytes, progress_bar
+
+
+def verbosity_options(func):
+    """-v/-q on a subcommand too (``reloc build-map ... -v``)."""
+
+    @click.option("-v", "--verbose", "sub_verbose", count=True, help="More log output.")
+    @click.option("-q", "--quiet", "sub_quiet", count=True, help="Less output, no progress bar.")
+    @click.pass_context
+    @functools.wraps(func)
+    def wrapper(ctx: click.Context, *args, sub_verbose: int = 0, sub_quiet: int = 0, **kwargs):
+        if sub_verbose or sub_quiet:
+            configure_logging(sub_verbose, sub_quiet)
+            ctx.obj["quiet"] = ctx.obj.get("quiet", False) or sub_quiet > 0
+        return ctx.invoke(func, *args, **kwargs)
+
+    return wrapper
+
+
+def _quiet() -> bool:
+    ctx = click.get_current_context()
+    return bool(ctx.obj and ctx.obj.get("quiet"))
+
+
+CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YAML file "
+               "(default: SEQUENCE_DIR/camera.yaml, else the preset named by the folder).")
+
+
+# ------------------------------------------------------------------------- build-map
+
+
+@cli.command("build-map")
+@click.argument("sequence_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Map file to write (HDF5).")
+@click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml", help=CAMERA_HELP)
+@click.option("--features", type=click.IntRange(min=1), default=1000, show_default=True,
+              help="ORB features per frame.")
+@click.option("--levels", type=click.IntRange(min=1, max=32), default=8, show_default=True,
+              help="ORB pyramid levels.")
+@click.option("--scale-factor", type=click.FloatRange(min=1.0, min_open=True, max=4.0),
+              default=1.2, show_default=True, help="ORB pyramid scale factor.")
+@click.option("--fast-threshold", type=click.IntRange(min=1, max=255), default=20,
+              show_default=True, help="ORB FAST threshold.")
+@click.option("--holdout-every", type=click.IntRange(min=1), default=None,
+              help="Hold out frames with index %% N == K (the queries of reloc evaluate).")
+@click.option("--holdout-offset", type=click.IntRange(min=0), default=0, show_default=True,
+              help="K in --holdout-every.")
+@click.option("--max-dt", type=click.FloatRange(min=0.0, min_open=True, max=1.0), default=0.02,
+              show_default=True, help="Association tolerance in seconds (depth and ground truth).")
+@click.option("--index", "index_kind", default=None,
+              help="Retrieval index stored in the map (see reloc query --retrieval).")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Worker processes for feature extraction [default: number of cores].")
+@click.option("--overwrite", is_flag=True, help="Replace an existing map.")
+@verbosity_options
+def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, fast_threshold,
+                  holdout_every, holdout_offset, max_dt, index_kind, jobs, overwrite):
+    """Build a map of SEQUENCE_DIR (a TUM RGB-D sequence folder) into one HDF5 file."""
+    from reloc.build import build_map, default_jobs
+    from reloc.features import OrbConfig
+
+    if holdout_every and holdout_offset >= holdout_every:
+        raise click.BadParameter(f"must be smaller than --holdout-every ({holdout_every})",
+                                 param_hint="--holdout-offset")
+    if index_kind is None:
+        try:
+            from reloc.index import DEFAULT_INDEX as index_kind
+        except ImportError:
+            index_kind = "none"
+    orb = OrbConfig(n_features=features, n_levels=levels, scale_factor=scale_factor,
+                    fast_threshold=fast_threshold)
+    with progress_bar(not _quiet(), desc="build-map") as wrap:
+        report = build_map(
+            sequence_dir, output, camera=camera, orb=orb, holdout_every=holdout_every or 0,
+            holdout_offset=holdout_offset, max_dt_s=max_dt, overwrite=overwrite,
+            jobs=jobs or default_jobs(), index=index_kind, progress=wrap,
+        )
+    if _quiet():
+        return
+    skipped = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in report.skipped.items() if v)
+    click.echo(f"map          {report.path}")
+    click.echo(f"frames       {report.n_mapped} mapped, {report.n_heldout} held out, "
+               f"{sum(report.skipped.values())} skipped" + (f" ({skipped})" if skipped else "")
+               + f" of {report.n_frames}")
+    click.echo(f"features     {report.mean_features:.0f} per frame "
+               f"({report.mean_features_with_depth:.0f} with depth), {report.orb}")
+    click.echo(f"camera       {report.camera}; index {report.index_kind}")
+    click.echo(f"size         {human_bytes(report.size_bytes)}")
+    click.echo(f"time         {report.seconds:.1f} s")
+
+
+# ------------------------------------------------------------------------------ info
+
+
+@cli.command("info")
+@click.argument("map_path", metavar="MAP.h5", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def info_cmd(map_path, as_json):
+    """Describe a map file."""
+    from reloc.mapdb import map_summary
+
+    s = map_summary(map_path)
+    if as_json:
+        click.echo(json.dumps(s, indent=2))
+        return
+    cam = s["camera"]
+    click.echo(f"map            {s['path']}")
+    click.echo(f"format         version {s['format_version']} (reloc {s['reloc_version']}, "
+               f"created {s['created_utc']})")
+    click.echo(f"sequence       {s['sequence_name']} ({s['sequence_dir']}), "
+               f"max dt {s['max_dt_s']} s")
+    click.echo(f"frames         {s['n_frames']} mapped, {s['n_heldout']} held out"
+               + (f" (every {s['holdout_every']}, offset {s['holdout_offset']})"
+                  if s["holdout_every"] else ""))
+    fpf = s["features_per_frame"]
+    click.echo(f"features       {s['n_features']} total; per frame min {fpf['min']}, "
+               f"mean {fpf['mean']:.0f}, max {fpf['max']}; {s['n_features_with_depth']} with depth")
+    click.echo(f"orb            {s['orb_config']}")
+    click.echo(f"camera         {cam['name']}: fx {cam['fx']} fy {cam['fy']} cx {cam['cx']} "
+               f"cy {cam['cy']} dist {cam['dist']} {cam['width']}x{cam['height']}, "
+               f"depth scale {cam['depth_scale']}")
+    click.echo(f"index          {s['index_kind'] or 'none'}")
+    click.echo(f"file size      {human_bytes(s['size_bytes'])}")
+
+
+# ----------------------------------------------------------------------------- synth
+
+
+@cli.command("synth")
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option("--frames", type=click.IntRange(min=1, max=100000), default=60, show_default=True,
+              help="Number of colour frames (30 Hz).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the scene textures and the camera path.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing synthetic sequence.")
+def synth_cmd(out_dir, frames, seed, overwrite):
+    """Write a synthetic RGB-D sequence in TUM layout (textured room, smooth camera path)."""
+    from reloc.synth import synthesize_sequence
+
+    info = synthesize_sequence(out_dir, n_frames=frames, seed=seed, overwrite=overwrite)
+    if not _quiet():
+        click.echo(f"wrote {info.n_frames} frames (seed {info.seed}) to {info.out_dir}")
