@@ -108,4 +108,4 @@ def main() -> None:
 
 
 # Commands register themselves on import.
-from reloc.cli import commands  # noqa: E402,F401
+from reloc.cli import commands, query  # noqa: E402,F401

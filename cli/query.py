@@ -1,0 +1,195 @@
+"""``reloc query``: localize one or many images against a map."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import click
+import numpy as np
+
+from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
+from reloc.errors import FormatError, ImageError, RelocError
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
+def iter_image_paths(images: tuple[str, ...], from_list: Path | None) -> Iterator[Path]:
+    """Paths from arguments (files or folders), ``--from-list FILE`` and ``-`` (stdin)."""
+    def expand(p: str) -> Iterator[Path]:
+        path = Path(p)
+        if path.is_dir():
+            found = sorted(q for q in path.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise ImageError("folder holds no images", where=path)
+            yield from found
+        else:
+            yield path
+
+    for item in images:
+        if item == "-":
+            for line in sys.stdin:
+                if line.strip():
+                    yield from expand(line.strip())
+        else:
+            yield from expand(item)
+    if from_list is not None:
+        try:
+            lines = from_list.read_text(encoding="utf-8").splitlines()
+        except OSError as exc:
+            raise FormatError(f"cannot read list: {exc.strerror}", where=from_list) from None
+        for line in lines:
+            line = line.strip()
+            if line and not line.startswith("#"):
+                yield from expand(line)
+
+
+def _fmt_vec(v, digits: int = 4) -> str:
+    return "(" + ", ".join(f"{x:.{digits}f}" for x in v) + ")"
+
+
+def format_human(d: dict) -> str:
+    lines = [f"image        {d['image']}"]
+    status = d["status"]
+    lines.append(f"status       {status}" + (f": {d['reason']}" if d["reason"] else ""))
+    bf = d.get("best_frame")
+    if bf:
+        lines.append(f"best view    map frame {bf['map_frame']} (sequence index {bf['index']}, "
+                     f"t={bf['timestamp']:.6f}, {bf['rgb']})")
+    lines.append(f"features     {d['n_keypoints']} keypoints, {d['n_matches']} matches to the "
+                 f"best view (ratio {d['match_ratio']:.2f}), {d['n_inliers']} PnP inliers")
+    if d.get("pose"):
+        p = d["pose"]
+        lines.append(f"position     t_world_cam {_fmt_vec(p['t_world_cam'])} m")
+        lines.append(f"orientation  quat_world_cam_xyzw {_fmt_vec(p['quat_world_cam_xyzw'])}, "
+                     f"reprojection RMSE {p['reproj_rmse_px']:.2f} px")
+    for key, label in (("homography", "homography "), ("essential", "essential  ")):
+        r = d.get(key)
+        if r:
+            lines.append(f"{label}  rotation to best view {r['rotation_deg']:.2f} deg about "
+                         f"{_fmt_vec(r['axis'], 3)}, translation dir "
+                         f"{_fmt_vec(r['translation_dir'], 3)}")
+    if d.get("pose") and d["pose"].get("relative_rotation_deg") is not None:
+        lines.append(f"pnp          rotation to best view {d['pose']['relative_rotation_deg']:.2f}"
+                     " deg")
+    if d.get("homography_vs_essential_deg") is not None:
+        lines.append(f"disagreement homography vs essential {d['homography_vs_essential_deg']:.2f}"
+                     " deg")
+    if d.get("distance_m") is not None:
+        extra = (f", image centre {d['distance_centre_m']:.3f} m"
+                 if d.get("distance_centre_m") is not None else "")
+        lines.append(f"distance     {d['distance_m']:.3f} m to the scene "
+                     f"({d['distance_source'].replace('_', ' ')}){extra}")
+    if d.get("gt"):
+        g = d["gt"]
+        txt = f"ground truth theta to best view {g['theta_deg']:.2f} deg"
+        if "trans_err_m" in g:
+            txt += (f"; pose error {g['trans_err_m'] * 100:.2f} cm, "
+                    f"{g['rot_err_deg']:.2f} deg")
+        lines.append(txt)
+    t = d["timings_ms"]
+    lines.append("time         " + ", ".join(f"{k} {t[k]:.1f}" for k in
+                                            ("extract", "retrieve", "match", "verify", "pose"))
+                 + f" ms; total {t['total']:.1f} ms")
+    return "\n".join(lines)
+
+
+@cli.command("query")
+@click.argument("images", nargs=-1)
+@click.option("--map", "map_path", type=click.Path(path_type=Path), required=True,
+              help="Map file built by reloc build-map.")
+@click.option("--from-list", type=click.Path(path_type=Path), default=None,
+              help="Text file with one image path per line.")
+@click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
+              help="Camera of the query images when it differs from the map's.")
+@click.option("--retrieval", type=click.Choice(["index", "exact"]), default="index",
+              show_default=True, help="Candidate retrieval: binary index or every frame in turn.")
+@click.option("--top-k", type=click.IntRange(min=1, max=100), default=5, show_default=True,
+              help="Candidate views verified geometrically.")
+@click.option("--ratio", type=click.FloatRange(min=0.0, min_open=True, max=1.0), default=0.8,
+              show_default=True, help="Lowe ratio of the Hamming matching.")
+@click.option("--mutual", is_flag=True, help="Require mutual nearest neighbours.")
+@click.option("--min-matches", type=click.IntRange(min=4), default=15, show_default=True,
+              help="Matches a candidate needs to be verified.")
+@click.option("--min-inliers", type=click.IntRange(min=4), default=50, show_default=True,
+              help="PnP inliers needed to accept a pose.")
+@click.option("--min-match-ratio", type=click.FloatRange(min=0.0, max=1.0), default=0.0,
+              show_default=True,
+              help="Seed paper's rule: no match below this fraction of matched keypoints (0=off).")
+@click.option("--ransac-px", type=click.FloatRange(min=0.0, min_open=True, max=50.0), default=3.0,
+              show_default=True, help="PnP and homography RANSAC threshold in pixels.")
+@click.option("--depth", "depth_path", type=click.Path(path_type=Path), default=None,
+              help="Depth PNG of the query (single image): distance from measured depth.")
+@click.option("--groundtruth", type=click.Path(path_type=Path), default=None,
+              help="TUM trajectory: compare with the pose at the timestamp in the file name.")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object per image (JSON lines).")
+@click.option("--draw", type=click.Path(path_type=Path), default=None,
+              help="Write query and best view side by side with the 20 best inlier matches.")
+@click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
+              help="Parallel queries (threads).")
+def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutual, min_matches,
+              min_inliers, min_match_ratio, ransac_px, depth_path, groundtruth, as_json, draw,
+              jobs):
+    """Localize IMAGES (files, folders, or - for paths on stdin) against a map.
+
+    Exit code for a single image: 0 localized, 3 no match found; 2 bad input.
+    With several images: 0 when all were processed.
+    """
+    from reloc.camera import resolve_camera
+    from reloc.localize import LocalizeConfig, load_localizer
+    from reloc.query import QueryRunner
+
+    if not images and from_list is None:
+        raise click.UsageError("give at least one IMAGE, a folder, - (stdin) or --from-list")
+    config = LocalizeConfig(retrieval=retrieval, top_k=top_k, ratio=ratio, mutual=mutual,
+                            min_matches=min_matches, min_inliers=min_inliers,
+                            min_match_ratio=min_match_ratio, pnp_ransac_px=ransac_px,
+                            homography_ransac_px=ransac_px)
+    cam = resolve_camera(camera) if camera else None
+    localizer = load_localizer(map_path, config, cam)
+    runner = QueryRunner(localizer, groundtruth=groundtruth)
+    paths = iter_image_paths(images, from_list)
+    single = len(images) == 1 and images[0] != "-" and from_list is None \
+        and not Path(images[0]).is_dir()
+    if (depth_path or draw) and not single:
+        raise click.UsageError("--depth and --draw take a single IMAGE")
+    n_done = n_localized = 0
+    last = None
+    for path, result in runner.run(paths, depth_path=depth_path, jobs=jobs):
+        n_done += 1
+        if isinstance(result, RelocError):
+            if single:
+                raise result
+            click.echo(f"reloc: error: {result}", err=True)
+            if as_json:
+                click.echo(json.dumps({"status": "error", "image": str(path),
+                                       "reason": str(result)}), nl=True)
+            continue
+        last = result
+        n_localized += result.localized
+        d = result.to_dict()
+        if as_json:
+            click.echo(json.dumps(d, default=_json_default))
+        else:
+            click.echo(format_human(d) + ("\n" if not single else ""))
+        sys.stdout.flush()
+    if draw and last is not None:
+        from reloc.draw import draw_matches
+
+        draw_matches(localizer, runner.last_image_path, last, draw)
+        if not as_json:
+            click.echo(f"drawing      {draw}")
+    if n_done == 0:
+        raise click.UsageError("no images to query")
+    if single:
+        sys.exit(EXIT_OK if last is not None and last.localized else EXIT_NO_MATCH)
+    if not as_json:
+        click.echo(f"{n_localized}/{n_done} localized", err=True)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)

@@ -1,0 +1,72 @@
+"""Running many queries against one loaded map (``reloc query a.png b.png ...``)."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from reloc.errors import RelocError
+from reloc.images import read_depth, read_gray
+from reloc.localize import Localization, Localizer, QueryInput
+from reloc.tum import interpolate_poses, read_trajectory
+
+_STAMP = re.compile(r"(\d+\.\d+)")
+
+
+def timestamp_from_name(path: str | Path) -> float | None:
+    """The TUM timestamp in a file name like ``1305031102.175304.png``, or None."""
+    m = _STAMP.search(Path(path).name)
+    return float(m.group(1)) if m else None
+
+
+class QueryRunner:
+    """Reads query images, attaches ground truth and depth, calls ``Localizer.localize``."""
+
+    def __init__(self, localizer: Localizer, groundtruth: str | Path | None = None):
+        self.localizer = localizer
+        self.traj = read_trajectory(groundtruth) if groundtruth else None
+        self.last_image_path: Path | None = None
+
+    def make_input(self, path: Path, depth_path: Path | None = None) -> QueryInput:
+        cam = self.localizer.camera
+        size = (cam.width, cam.height)
+        image = read_gray(path, expected_size=size)
+        stamp = timestamp_from_name(path)
+        gt = None
+        if self.traj is not None and stamp is not None:
+            poses, valid = interpolate_poses(self.traj, np.array([stamp]),
+                                             self.localizer.data.max_dt_s)
+            gt = poses[0] if valid[0] else None
+        depth = read_depth(depth_path, expected_size=size) if depth_path else None
+        return QueryInput(image=image, name=str(path), timestamp_s=stamp, depth_raw=depth,
+                          gt_t_world_cam=gt)
+
+    def one(self, path: Path, depth_path: Path | None = None) -> Localization | RelocError:
+        try:
+            q = self.make_input(path, depth_path)
+        except RelocError as exc:
+            return exc
+        self.last_image_path = path
+        return self.localizer.localize(q)
+
+    def run(self, paths: Iterable[Path], depth_path: Path | None = None,
+            jobs: int = 1) -> Iterator[tuple[Path, Localization | RelocError]]:
+        """Results in input order; with jobs > 1 queries run in a thread pool
+        (OpenCV and faiss release the GIL)."""
+        if jobs <= 1:
+            for p in paths:
+                yield p, self.one(p, depth_path)
+            return
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            window: list = []
+            for p in paths:
+                window.append((p, pool.submit(self.one, p, depth_path)))
+                if len(window) >= 2 * jobs:
+                    q, fut = window.pop(0)
+                    yield q, fut.result()
+            for q, fut in window:
+                yield q, fut.result()
