@@ -1,0 +1,119 @@
+"""The HDF5 map: round trip and atomic writing."""
+
+import numpy as np
+import pytest
+
+from reloc.camera import PRESETS
+from reloc.errors import MapError
+from reloc.features import OrbConfig
+from reloc.mapdb import Features, FrameTable, MapData, read_map, write_map
+
+
+def _fake_map(n_frames=3, per_frame=5, seed=0) -> MapData:
+    rng = np.random.default_rng(seed)
+    n = n_frames * per_frame
+    feats = Features(
+        keypoints=rng.uniform(0, 600, (n, 6)).astype(np.float32),
+        keypoints_undist=rng.uniform(0, 600, (n, 2)).astype(np.float32),
+        descriptors=rng.integers(0, 256, (n, 32), dtype=np.uint8),
+        depth_m=np.where(rng.random(n) < 0.2, np.nan, rng.uniform(0.5, 4, n)).astype(np.float32),
+        points_cam=rng.normal(size=(n, 3)).astype(np.float32),
+        points_world=rng.normal(size=(n, 3)).astype(np.float32),
+    )
+    frames = FrameTable(
+        index=np.arange(n_frames, dtype=np.int64) * 2 + 1,
+        timestamp_s=1305031102.0 + np.arange(n_frames) * 0.1,
+        rgb=[f"rgb/{i}.png" for i in range(n_frames)],
+        depth=[f"depth/{i}.png" for i in range(n_frames)],
+        t_world_cam=np.hstack([rng.normal(size=(n_frames, 3)), np.tile([0, 0, 0, 1.0],
+                                                                       (n_frames, 1))]),
+    )
+    held = FrameTable(index=np.array([0, 2]), timestamp_s=np.array([1.0, 2.0]),
+                      rgb=["rgb/a.png", "rgb/b.png"], depth=["depth/a.png", ""],
+                      t_world_cam=np.array([[0, 0, 0, 0, 0, 0, 1.0], [np.nan] * 7]))
+    return MapData(camera=PRESETS["fr1"], orb_config=OrbConfig(n_features=500), frames=frames,
+                   feature_offsets=np.arange(0, n + 1, per_frame, dtype=np.int64),
+                   features=feats, heldout=held, sequence_dir="/data/seq", sequence_name="seq",
+                   max_dt_s=0.015, holdout_every=2, holdout_offset=0, build={"jobs": 2},
+                   index_blob=np.arange(10, dtype=np.uint8), index_kind="test",
+                   index_params={"a": 1})
+
+
+def test_round_trip_every_array_and_attribute(tmp_path):
+    data = _fake_map()
+    path = write_map(tmp_path / "m.h5", data)
+    back = read_map(path)
+    for name in ("keypoints", "keypoints_undist", "descriptors", "depth_m", "points_cam",
+                 "points_world"):
+        a, b = getattr(data.features, name), getattr(back.features, name)
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    for table in ("frames", "heldout"):
+        ta, tb = getattr(data, table), getattr(back, table)
+        np.testing.assert_array_equal(ta.index, tb.index)
+        np.testing.assert_array_equal(ta.timestamp_s, tb.timestamp_s)
+        np.testing.assert_array_equal(ta.t_world_cam, tb.t_world_cam)
+        assert ta.rgb == tb.rgb and ta.depth == tb.depth
+    np.testing.assert_array_equal(back.feature_offsets, data.feature_offsets)
+    assert back.camera == data.camera and back.orb_config == data.orb_config
+    assert (back.sequence_dir, back.sequence_name, back.max_dt_s) == ("/data/seq", "seq", 0.015)
+    assert (back.holdout_every, back.holdout_offset, back.build) == (2, 0, {"jobs": 2})
+    assert back.index_kind == "test" and back.index_params == {"a": 1}
+    np.testing.assert_array_equal(back.index_blob, data.index_blob)
+    assert back.format_version == 1
+    np.testing.assert_array_equal(back.feature_frame, np.repeat([0, 1, 2], 5))
+
+
+def test_existing_map_needs_overwrite(tmp_path):
+    path = write_map(tmp_path / "m.h5", _fake_map(seed=1))
+    with pytest.raises(MapError, match="already exists"):
+        write_map(path, _fake_map(seed=2))
+    assert read_map(path).features.descriptors[0].tolist() == \
+        _fake_map(seed=1).features.descriptors[0].tolist()
+    write_map(path, _fake_map(seed=2), overwrite=True)
+    assert read_map(path).features.descriptors[0].tolist() == \
+        _fake_map(seed=2).features.descriptors[0].tolist()
+
+
+def test_failure_mid_write_leaves_no_file(tmp_path, monkeypatch):
+    import h5py
+
+    calls = {"n": 0}
+    real = h5py.Group.create_dataset
+
+    def failing(self, name, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 8:
+            raise OSError(28, "No space left on device")
+        return real(self, name, *a, **k)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", failing)
+    target = tmp_path / "m.h5"
+    with pytest.raises(MapError, match="No space left"):
+        write_map(target, _fake_map())
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failure_mid_overwrite_keeps_the_old_map(tmp_path, monkeypatch):
+    import h5py
+
+    target = write_map(tmp_path / "m.h5", _fake_map(seed=1))
+    before = target.read_bytes()
+
+    def failing(self, name, *a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", failing)
+    with pytest.raises(KeyboardInterrupt):
+        write_map(target, _fake_map(seed=2), overwrite=True)
+    assert target.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["m.h5"]
+
+
+def test_validate_rejects_inconsistent_arrays(tmp_path):
+    data = _fake_map()
+    data.features.depth_m = data.features.depth_m[:-1]
+    with pytest.raises(MapError, match="depth_m"):
+        write_map(tmp_path / "m.h5", data)
+    assert not (tmp_path / "m.h5").exists()
