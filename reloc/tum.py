@@ -41,6 +41,7 @@ PathOrHandle = Union[str, Path, TextIO]
 
 DEFAULT_MAX_DT_S = 0.02
 QUAT_NORM_TOL = 0.01  # |‖q‖ - 1| above this is an error, below it q is normalised
+TIME_EPS_S = 1e-6  # slack on time tolerances: float64 timestamps near 1.3e9 s resolve ~2e-7 s
 
 
 @dataclass(frozen=True)
@@ -247,7 +248,7 @@ def nearest_within(stamps_s: np.ndarray, queries_s: np.ndarray, max_dt_s: float)
     d_right = np.abs(stamps_s[right] - queries_s)
     best = np.where(d_left <= d_right, left, right)
     dist = np.minimum(d_left, d_right)
-    return np.where(dist <= max_dt_s, best, -1).astype(np.int64)
+    return np.where(dist <= max_dt_s + TIME_EPS_S, best, -1).astype(np.int64)
 
 
 def interpolate_poses(
@@ -271,7 +272,8 @@ def interpolate_poses(
     inside = (hi > 0) & (hi < len(ts))
     lo = np.clip(hi - 1, 0, len(ts) - 1)
     hi_c = np.clip(hi, 0, len(ts) - 1)
-    ok = inside & (q - ts[lo] <= max_dt_s) & (ts[hi_c] - q <= max_dt_s)
+    tol = max_dt_s + TIME_EPS_S
+    ok = inside & (q - ts[lo] <= tol) & (ts[hi_c] - q <= tol)
     for i in np.flatnonzero(exact):
         j = hi[i]
         out[i, :3] = traj.positions_xyz[j]
