@@ -258,12 +258,15 @@ def essential_pose(
         return None
     f = 0.5 * (K_q[0, 0] + K_q[1, 1])
     try:
-        E, mask = cv2.findEssentialMat(nm, nq, np.eye(3), method=cv2.RANSAC, prob=0.999,
-                                       threshold=ransac_px / f)
+        # USAC (OpenCV >= 4.5) is 2-3x faster than classic RANSAC here
+        method = getattr(cv2, "USAC_DEFAULT", cv2.RANSAC)
+        E, mask = cv2.findEssentialMat(nm, nq, np.eye(3), method=method, prob=0.999,
+                                       threshold=ransac_px / f, maxIters=1000)
     except cv2.error:
         return None
-    if E is None or E.shape != (3, 3) or mask is None:
+    if E is None or mask is None or E.shape[0] < 3 or E.shape[1] != 3:
         return None
+    E = E[:3]  # several solutions may be stacked; the first is the best scored
     n_good, R, t, mask2 = cv2.recoverPose(E, nm, nq, np.eye(3), mask=mask.copy())
     if n_good < 5:
         return None

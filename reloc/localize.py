@@ -49,6 +49,7 @@ logger = logging.getLogger(__name__)
 
 STATUS_LOCALIZED = "localized"
 STATUS_NO_MATCH = "no_match"
+MAX_TWO_VIEW_POINTS = 300  # correspondences used for the homography and essential matrix
 
 
 @dataclass(frozen=True)
@@ -246,9 +247,11 @@ class Localizer:
         pts_world = self.data.features.points_world
         best: tuple[Candidate, PnPResult] | None = None
         most_matches = max(c.votes for c in usable)
-        for c in usable:
-            if c.votes < cfg.min_matches:
-                continue
+        # candidates come sorted by votes; inliers <= matches, so once a candidate has
+        # fewer matches than the best inlier count it cannot win and the rest are skipped
+        for c in sorted(usable, key=lambda c: -c.votes):
+            if c.votes < cfg.min_matches or (best is not None and c.votes <= best[1].n_inliers):
+                break
             res = solve_pnp(pts_world[c.map_rows], undist[c.query_idx], K,
                             ransac_px=cfg.pnp_ransac_px, iterations=cfg.pnp_iterations)
             if res is not None and (best is None or res.n_inliers > best[1].n_inliers):
@@ -271,14 +274,19 @@ class Localizer:
         if cfg.pool_candidates and len(usable) > 1:
             pnp = self._pooled_refine(usable, pnp, undist, K) or pnp
         t_world_cam = pnp.t_world_cam
-        # two-view relative pose to the best view (the paper's homography, and E)
+        # two-view relative pose to the best view (the paper's homography, and E), on the
+        # best view's PnP inliers (verified matches), at most MAX_TWO_VIEW_POINTS of them
         feats = self.data.features
-        pm = feats.keypoints_undist[cand.map_rows].astype(np.float64)
-        pq = undist[cand.query_idx]
+        best_inl = best[1].inliers
+        if len(best_inl) > MAX_TWO_VIEW_POINTS:
+            best_inl = best_inl[np.linspace(0, len(best_inl) - 1, MAX_TWO_VIEW_POINTS).astype(int)]
+        pm = feats.keypoints_undist[cand.map_rows[best_inl]].astype(np.float64)
+        pq2 = undist[cand.query_idx[best_inl]]
         K_m = self.data.camera.K
-        ess = essential_pose(pm, pq, K_m, K, ransac_px=cfg.essential_ransac_px)
-        hom = homography_pose(pm, pq, K_m, K, ransac_px=cfg.homography_ransac_px,
+        ess = essential_pose(pm, pq2, K_m, K, ransac_px=cfg.essential_ransac_px)
+        hom = homography_pose(pm, pq2, K_m, K, ransac_px=cfg.homography_ransac_px,
                               reference_R=None if ess is None else ess.R_q_m)
+        pq = undist[cand.query_idx]
         map_pose = self.data.frames.t_world_cam[cand.frame]
         pnp_rel = relative_rotation(map_pose, t_world_cam)
         # inliers of the best view under the final pose (for drawing and distance)
