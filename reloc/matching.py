@@ -100,7 +100,7 @@ class Retriever:
         if self.mode is RetrievalMode.EXACT:
             cands = self._exact(query_desc, ratio, max_distance)
         else:
-            cands = self._indexed(query_desc, ratio, max_distance, knn)
+            cands = self._indexed(query_desc, ratio, max_distance, knn, top_k)
         cands.sort(key=lambda c: (-c.votes, c.frame))
         cands = [c for c in cands[:top_k] if c.votes > 0]
         if mutual:
@@ -131,30 +131,19 @@ class Retriever:
         return out
 
     def _indexed(self, query_desc: np.ndarray, ratio: float, max_distance: int,
-                 knn: int) -> list[Candidate]:
-        from reloc.index import frame_votes
+                 knn: int, top_k: int) -> list[Candidate]:
+        from reloc.index import frame_votes, top_frames
 
         assert self._index is not None
         dist, rows = self._index.search(query_desc, knn)
         votes, matches = frame_votes(dist, rows, self.feature_frame, self.data.n_frames,
                                      ratio=ratio, max_distance=max_distance)
-        return _candidates_from_matches(votes, matches, dist, rows)
-
-
-def _candidates_from_matches(votes, matches, dist, rows) -> list[Candidate]:
-    """Candidates from ``frame_votes`` output: matches (P, 3) of (frame, query_idx, map_row)."""
-    if len(matches) == 0:
-        return []
-    frames = matches[:, 0]
-    order = np.argsort(frames, kind="stable")
-    m = matches[order]
-    bounds = np.flatnonzero(np.diff(m[:, 0])) + 1
-    out = []
-    for chunk in np.split(m, bounds):
-        q = chunk[:, 1]
-        r = chunk[:, 2]
-        # the distance of each (query, row) pair, looked up in the neighbour lists
-        column = (rows[q] == r[:, None]).argmax(axis=1)
-        d = dist[q, column].astype(np.int32)
-        out.append(Candidate(int(chunk[0, 0]), q.astype(np.int64), r.astype(np.int64), d))
-    return out
+        out = []
+        for f in top_frames(votes, top_k):
+            lo, hi = np.searchsorted(matches[:, 0], [f, f + 1])  # matches sorted by frame
+            q = matches[lo:hi, 1]
+            r = matches[lo:hi, 2]
+            # the Hamming distance of each pair, looked up in the neighbour lists
+            column = (rows[q] == r[:, None]).argmax(axis=1)
+            out.append(Candidate(int(f), q.copy(), r.copy(), dist[q, column].astype(np.int32)))
+        return out
