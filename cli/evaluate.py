@@ -1,0 +1,184 @@
+"""``reloc evaluate`` (a map on frames with ground truth) and ``reloc demo`` (all on
+a synthetic sequence, no download)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+from reloc.cli.commands import _quiet, verbosity_options
+from reloc.cli.main import FiniteFloatRange, cli, progress_bar
+
+
+def matching_options(func):
+    """The pipeline options of ``reloc query`` that make sense for an evaluation."""
+    options = [
+        click.option("--retrieval", type=click.Choice(["index", "exact"]), default="index",
+                     show_default=True,
+                     help="Candidate retrieval: binary index or every frame in turn."),
+        click.option("--top-k", type=click.IntRange(min=1, max=100), default=5,
+                     show_default=True, help="Candidate views verified geometrically."),
+        click.option("--ratio", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
+                     default=0.8, show_default=True, help="Lowe ratio of the Hamming matching."),
+        click.option("--mutual", is_flag=True, help="Require mutual nearest neighbours."),
+        click.option("--min-matches", type=click.IntRange(min=4), default=15,
+                     show_default=True, help="Matches a candidate needs to be verified."),
+        click.option("--min-inliers", type=click.IntRange(min=4), default=50,
+                     show_default=True, help="PnP inliers needed to accept a pose."),
+        click.option("--min-match-ratio", type=FiniteFloatRange(min=0.0, max=1.0), default=0.0,
+                     show_default=True, help="Seed paper's rule: no match below this fraction "
+                     "of matched keypoints (0=off)."),
+        click.option("--ransac-px", type=FiniteFloatRange(min=0.0, min_open=True, max=50.0),
+                     default=3.0, show_default=True,
+                     help="PnP and homography RANSAC threshold in pixels."),
+    ]
+    for opt in reversed(options):
+        func = opt(func)
+    return func
+
+
+def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inliers,
+                        min_match_ratio, ransac_px):
+    from reloc.localize import LocalizeConfig
+
+    return LocalizeConfig(retrieval=retrieval, top_k=top_k, ratio=ratio, mutual=mutual,
+                          min_matches=min_matches, min_inliers=min_inliers,
+                          min_match_ratio=min_match_ratio, pnp_ransac_px=ransac_px,
+                          homography_ransac_px=ransac_px)
+
+
+def _config_kwargs(kwargs: dict) -> dict:
+    keys = ("retrieval", "top_k", "ratio", "mutual", "min_matches", "min_inliers",
+            "min_match_ratio", "ransac_px")
+    return {k: kwargs.pop(k) for k in keys}
+
+
+def _num(v, fmt: str, scale: float = 1.0, unit: str = "") -> str:
+    return "-" if v is None else f"{v * scale:{fmt}}{unit}"
+
+
+def format_table(summary: dict, report_dir: Path | None = None) -> str:
+    """The terminal summary of an evaluation."""
+    s = summary
+    n = s["n_queries"]
+    src = "held-out frames of the map" if s["queries"]["source"] == "heldout" else \
+        "frames of the folder not in the map"
+    te, re_ = s["trans_err_m"], s["rot_err_deg"]
+    rows = [
+        ("queries", f"{n} ({src})"),
+        ("localized", f"{s['n_localized']} ({_num(s['localized_rate'], '.1f', 100, ' %')})"),
+        ("no match", str(s["n_no_match"])),
+        ("false accepts", str(s["n_false_accepts"])),
+        ("recall@1", _num(s["recall_at_1"], ".1f", 100, " %")),
+        ("translation", f"median {_num(te['median'], '.2f', 100, ' cm')}, "
+                        f"p90 {_num(te['p90'], '.2f', 100, ' cm')}, "
+                        f"max {_num(te['max'], '.2f', 100, ' cm')}"),
+        ("rotation", f"median {_num(re_['median'], '.2f', unit=' deg')}, "
+                     f"p90 {_num(re_['p90'], '.2f', unit=' deg')}, "
+                     f"max {_num(re_['max'], '.2f', unit=' deg')}"),
+        ("within", "  ".join(f"{k.replace('_', '/')} {_num(v, '.1f', 100, ' %')}"
+                             for k, v in s["within"].items())),
+        ("latency", f"median {_num(s['latency_ms']['median'], '.1f', unit=' ms')}, "
+                    f"p95 {_num(s['latency_ms']['p95'], '.1f', unit=' ms')}"),
+    ]
+    neg = s.get("negatives")
+    if neg:
+        rows.append(("negatives", f"{neg['n_accepted']} of {neg['n']} accepted "
+                                  f"({_num(neg['rate'], '.1f', 100, ' %')})"))
+    if report_dir is not None:
+        rows.append(("report", str(Path(report_dir) / "report.md")))
+    width = max(len(k) for k, _ in rows) + 2
+    return "\n".join(f"{k:<{width}}{v}" for k, v in rows)
+
+
+# -------------------------------------------------------------------------- evaluate
+
+
+@cli.command("evaluate")
+@click.argument("sequence_dir", type=click.Path(path_type=Path))
+@click.option("--map", "map_path", type=click.Path(path_type=Path), required=True,
+              help="Map file built by reloc build-map.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Report folder [default: ./reloc-report-<sequence name>].")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Query every N-th frame only (negatives too).")
+@click.option("--limit", type=click.IntRange(min=1), default=None,
+              help="Query at most N frames (and N negatives).")
+@click.option("--negatives", "negatives_dir", type=click.Path(path_type=Path), default=None,
+              help="Folder of images of other scenes (or a TUM sequence): each one "
+                   "localized is a false accept.")
+@click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
+              help="Camera of the query images when it differs from the map's.")
+@click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
+              default=None, help="Association tolerance in seconds [default: the map's].")
+@matching_options
+@click.option("--json", "as_json", is_flag=True,
+              help="Print summary.json to stdout instead of the table.")
+@click.option("--no-plots", is_flag=True, help="Skip the pictures (faster).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing report folder.")
+@verbosity_options
+def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, camera, max_dt,
+                 as_json, no_plots, overwrite, **kwargs):
+    """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
+    frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
+    from reloc.camera import resolve_camera
+    from reloc.evaluate import evaluate
+    from reloc.report import check_report_dir, summary_json, write_report
+
+    config = config_from_options(**_config_kwargs(kwargs))
+    output = output or Path(f"reloc-report-{Path(sequence_dir).resolve().name}")
+    check_report_dir(output, overwrite)  # fail before the long part
+    cam = resolve_camera(camera) if camera else None
+    with progress_bar(not _quiet(), desc="evaluate") as wrap:
+        result = evaluate(sequence_dir, map_path, config=config, every=every, limit=limit,
+                          negatives_dir=negatives_dir, progress=wrap, max_dt_s=max_dt,
+                          camera=cam)
+    write_report(result, output, overwrite=overwrite, plots=not no_plots)
+    if as_json:
+        click.echo(summary_json(result), nl=False)
+    elif not _quiet():
+        click.echo(format_table(result.summary, output))
+
+
+# ------------------------------------------------------------------------------ demo
+
+
+@cli.command("demo")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("reloc-demo"),
+              show_default=True, help="Folder the demo owns (replaced on the next run).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the synthetic scene and camera path.")
+@click.option("--frames", type=click.IntRange(min=10, max=2000), default=100, show_default=True,
+              help="Frames of the synthetic sequence (every 5th is a query).")
+@click.option("--retrieval", type=click.Choice(["index", "exact"]), default="index",
+              show_default=True, help="Candidate retrieval of the queries.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print summary.json to stdout instead of the table.")
+@verbosity_options
+def demo_cmd(out_dir, seed, frames, retrieval, as_json):
+    """Synthesize a sequence, map it with every 5th frame held out, evaluate the held-out
+    frames and write a report: the whole job on a fresh machine, no download."""
+    from reloc.evaluate import run_demo
+    from reloc.localize import LocalizeConfig
+    from reloc.report import summary_json
+
+    quiet = _quiet()
+
+    def notify(text: str) -> None:
+        if not quiet:
+            click.echo(f"demo: {text}", err=True)
+
+    with progress_bar(not quiet, desc="demo") as wrap:
+        demo = run_demo(out_dir, seed=seed, n_frames=frames,
+                        config=LocalizeConfig(retrieval=retrieval), progress=wrap,
+                        notify=notify)
+    if as_json:
+        click.echo(summary_json(demo.result), nl=False)
+        return
+    if quiet:
+        return
+    click.echo(f"{'sequence':<15}{demo.sequence_dir}")
+    click.echo(f"{'map':<15}{demo.map_path} ({demo.result.summary['map']['n_frames']} "
+               f"frames mapped, {demo.result.summary['map']['n_heldout']} held out)")
+    click.echo(format_table(demo.result.summary, demo.report_dir))
+    click.echo(f"{'time':<15}{demo.seconds:.1f} s")

@@ -1,0 +1,587 @@
+"""Evaluating a map on frames with ground truth (``reloc evaluate``).
+
+Queries
+-------
+The frames of ``sequence_dir`` that have ground truth and are not in the map:
+
+* if the map was built from this recording (same resolved folder, or same
+  sequence name and every mapped frame's timestamp and file found in the
+  folder), the held-out frames the map records (``MapData.heldout``) that have a
+  ground-truth pose;
+* otherwise every frame of the folder with ground truth whose timestamp is not
+  one of the map's frames (e.g. map the first half of a recording, evaluate on a
+  folder holding the second half).
+
+Then ``every`` keeps every N-th of them and ``limit`` the first N. Each query
+is read as ``reloc query`` reads it and localized by the same
+``Localizer.localize``, *without* its depth image, so the distance to the scene
+(``Localization.distance_m``) is the estimate from the map points seen from the
+estimated pose: the median depth of the best view's inlier map points in the
+estimated camera frame. Afterwards the query's own (associated) depth image gives
+the reference (``scene_distances``): the median measured depth at those inlier
+keypoints where the depth image has a valid reading, compared with the median
+estimated depth at the *same* keypoints. (Comparing against ``distance_m`` itself
+would compare medians over different sets of points; in a scene with a near and a
+far layer, e.g. fr3_teddy, such medians jump between the layers by metres.)
+
+Negatives (``negatives_dir``): images of other scenes; every one of them is
+queried, and each that comes back localized is a false accept. ``every`` and
+``limit`` apply to them as well.
+
+The metrics are defined in ``reloc.metrics``; ``reloc.report`` writes the files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reloc import metrics
+from reloc._version import __version__
+from reloc.camera import Camera
+from reloc.errors import EvaluationError
+from reloc.geometry import quat_xyzw_to_matrix
+from reloc.images import read_depth, read_gray, sample_depth_m
+from reloc.localize import Localization, LocalizeConfig, Localizer, QueryInput, load_localizer
+from reloc.mapdb import MapData
+from reloc.query import timestamp_from_name
+from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, read_file_list
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
+SOURCE_HELDOUT = "heldout"  # queries = the map's held-out frames
+SOURCE_SEQUENCE = "sequence"  # queries = the frames of another folder of the recording
+
+_NAN7 = np.full(7, np.nan)
+
+
+@dataclass
+class QueryRecord:
+    """One evaluated image (a query with ground truth, or a negative)."""
+
+    rgb: str  # path relative to the sequence folder (queries) or as given (negatives)
+    index: int | None  # position in rgb.txt; None for a negative from a plain folder
+    timestamp_s: float | None
+    depth: str  # '' when none
+    gt_t_world_cam: np.ndarray  # (7,) NaN when none
+    result: Localization
+    best_gt_t_world_cam: np.ndarray  # (7,) ground truth of the best map view, NaN when none
+    trans_err_m: float = math.nan
+    rot_err_deg: float = math.nan
+    distance_est_m: float | None = None  # estimated, at the keypoints with valid query depth
+    distance_ref_m: float | None = None  # measured by the query's depth at those keypoints
+    distance_n: int = 0  # how many inlier keypoints have a valid query depth
+    recall_hit: bool = False
+    false_accept: bool = False
+
+    @property
+    def localized(self) -> bool:
+        return self.result.localized
+
+    @property
+    def est_t_world_cam(self) -> np.ndarray:
+        r = self.result
+        return _NAN7 if r.t_world_cam is None else np.asarray(r.t_world_cam, np.float64)
+
+    def gt_value(self, key: str) -> float | None:
+        g = self.result.gt or {}
+        v = g.get(key)
+        return None if v is None else float(v)
+
+    @property
+    def distance_err_m(self) -> float | None:
+        if self.distance_est_m is None or self.distance_ref_m is None:
+            return None
+        return float(self.distance_est_m - self.distance_ref_m)
+
+    @classmethod
+    def columns(cls) -> list[str]:
+        """The CSV header (the keys of ``row``)."""
+        blank = cls(rgb="", index=None, timestamp_s=None, depth="", gt_t_world_cam=_NAN7,
+                    result=Localization(status="", reason=""), best_gt_t_world_cam=_NAN7)
+        return list(blank.row())
+
+    def row(self) -> dict[str, Any]:
+        """The CSV row (``per_query.csv`` / ``negatives.csv``); None = empty cell."""
+        r = self.result
+        d = r.to_dict()
+        bf = r.best_frame_info or {}
+        est = self.est_t_world_cam
+        gt = self.gt_t_world_cam
+        row: dict[str, Any] = {
+            "index": self.index,
+            "timestamp": self.timestamp_s,
+            "rgb": self.rgb,
+            "depth": self.depth,
+            "status": r.status,
+            "reason": r.reason,
+            "best_map_frame": bf.get("map_frame"),
+            "best_index": bf.get("index"),
+            "best_timestamp": bf.get("timestamp"),
+            "best_rgb": bf.get("rgb"),
+            "n_keypoints": r.n_keypoints,
+            "n_matches": r.n_matches,
+            "n_inliers": r.n_inliers,
+            "match_ratio": r.match_ratio,
+            "n_candidates": r.n_candidates,
+            "reproj_rmse_px": r.reproj_rmse_px,
+        }
+        for prefix, pose in (("est", est), ("gt", gt)):
+            for name, v in zip(("tx", "ty", "tz", "qx", "qy", "qz", "qw"), pose, strict=True):
+                row[f"{prefix}_{name}"] = v
+        row.update({
+            "trans_err_m": self.trans_err_m,
+            "rot_err_deg": self.rot_err_deg,
+            "false_accept": int(self.false_accept),
+            "recall_hit": int(self.recall_hit),
+            "theta_deg": self.gt_value("theta_deg"),
+            "view_distance_m": self.gt_value("view_distance_m"),
+            "homography_rot_err_deg": self.gt_value("homography_rot_err_deg"),
+            "essential_rot_err_deg": self.gt_value("essential_rot_err_deg"),
+            "homography_rotation_deg": (d["homography"] or {}).get("rotation_deg"),
+            "essential_rotation_deg": (d["essential"] or {}).get("rotation_deg"),
+            "pnp_relative_rotation_deg": (d["pose"] or {}).get("relative_rotation_deg"),
+            "homography_vs_essential_deg": d["homography_vs_essential_deg"],
+            "distance_m": r.distance_m,
+            "distance_n": self.distance_n,
+            "distance_est_m": self.distance_est_m,
+            "distance_ref_m": self.distance_ref_m,
+            "distance_err_m": self.distance_err_m,
+        })
+        for k in (*metrics.STAGES, "total"):
+            row[f"{k}_ms"] = r.timings_ms.get(k)
+        return row
+
+
+@dataclass
+class EvaluationResult:
+    """What ``evaluate`` measured: ``summary`` is ``summary.json``."""
+
+    summary: dict[str, Any]
+    queries: list[QueryRecord]
+    negatives: list[QueryRecord] | None
+    sequence_dir: Path
+    sequence_name: str
+    map_positions_xyz: np.ndarray  # (F, 3) camera centres of the mapped frames
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def localized(self) -> list[QueryRecord]:
+        return [q for q in self.queries if q.localized]
+
+
+# ---------------------------------------------------------------------- selection
+
+
+def _stamp_key(t: float) -> int:
+    """Timestamps compared at the microsecond (TUM writes 6 decimals)."""
+    return int(round(float(t) * 1e6))
+
+
+def same_recording(seq: Sequence, data: MapData) -> bool:
+    """True when the map was built from this folder (see the module docstring)."""
+    try:
+        if data.sequence_dir and Path(data.sequence_dir).resolve() == seq.root.resolve():
+            return True
+    except OSError:
+        pass
+    if not data.sequence_name or data.sequence_name != seq.name:
+        return False
+    by_stamp = {_stamp_key(f.timestamp_s): f.rgb for f in seq.frames}
+    return all(by_stamp.get(_stamp_key(t)) == rgb
+               for t, rgb in zip(data.frames.timestamp_s, data.frames.rgb, strict=True))
+
+
+def select_queries(seq: Sequence, data: MapData) -> tuple[list[Frame], str, dict[str, int]]:
+    """The query frames (with ground truth, not in the map), the source, and counts of
+    frames left out (``no_groundtruth``, ``in_map``)."""
+    if same_recording(seq, data):
+        held = data.heldout
+        if len(held) == 0:
+            raise EvaluationError(
+                "the map was built from this sequence without held-out frames, so it has "
+                "no queries", where=seq.root,
+                hint="rebuild the map with --holdout-every N, or evaluate another folder")
+        frames: list[Frame] = []
+        no_gt = 0
+        for idx, stamp in zip(held.index, held.timestamp_s, strict=True):
+            i = int(idx)
+            if not (0 <= i < len(seq.frames)) or \
+                    _stamp_key(seq.frames[i].timestamp_s) != _stamp_key(stamp):
+                raise EvaluationError(
+                    f"held-out frame {i} (t={float(stamp):.6f}) of the map is not frame {i} "
+                    "of this folder", where=seq.root,
+                    hint="the folder changed after the map was built; rebuild the map")
+            fr = seq.frames[i]
+            if fr.t_world_cam is None:
+                no_gt += 1
+                continue
+            frames.append(fr)
+        return frames, SOURCE_HELDOUT, {"no_groundtruth": no_gt, "in_map": 0}
+    mapped = {_stamp_key(t) for t in data.frames.timestamp_s}
+    frames = []
+    no_gt = in_map = 0
+    for fr in seq.frames:
+        if fr.t_world_cam is None:
+            no_gt += 1
+        elif _stamp_key(fr.timestamp_s) in mapped:
+            in_map += 1
+        else:
+            frames.append(fr)
+    if in_map:
+        logger.warning("%d frames of %s are in the map and are not queried", in_map, seq.root)
+    return frames, SOURCE_SEQUENCE, {"no_groundtruth": no_gt, "in_map": in_map}
+
+
+def negative_images(folder: str | Path) -> list[Path]:
+    """The images of a negatives folder: a TUM sequence's rgb.txt entries, else the
+    images in ``folder/rgb/``, else the images in ``folder`` (sorted by name)."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise EvaluationError("negatives folder not found", where=folder)
+    if not folder.is_dir():
+        raise EvaluationError("negatives must be a folder of images or a TUM sequence",
+                              where=folder)
+    if (folder / "rgb.txt").is_file():
+        _, names = read_file_list(folder / "rgb.txt")
+        paths = [folder / n for n in names]
+    else:
+        where = folder / "rgb" if (folder / "rgb").is_dir() else folder
+        paths = sorted(p for p in where.iterdir()
+                       if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise EvaluationError("negatives folder holds no images", where=folder)
+    return paths
+
+
+def _subsample(items: list, every: int, limit: int | None) -> list:
+    items = items[::every]
+    return items if limit is None else items[:limit]
+
+
+# ------------------------------------------------------------------------- running
+
+
+def inlier_depths_m(data: MapData, result: Localization) -> np.ndarray:
+    """Depth (N,) of the best view's inlier map points in the estimated camera frame, m.
+
+    Their median is ``Localization.distance_m`` of a query localized without depth.
+    """
+    if result.inlier_pairs is None or result.t_world_cam is None:
+        return np.zeros(0)
+    X = np.asarray(data.features.points_world[result.inlier_pairs[:, 1]], np.float64)
+    T = np.asarray(result.t_world_cam, np.float64)
+    return ((X - T[:3]) @ quat_xyzw_to_matrix(T[3:7]))[:, 2]
+
+
+def scene_distances(depth_raw: np.ndarray, result: Localization, data: MapData,
+                    depth_scale: float) -> tuple[float | None, float | None, int]:
+    """(estimated, measured, n): medians over the best view's inlier keypoints that have
+    a valid reading in the query's depth image ``depth_raw`` (uint16, raw pixels).
+
+    measured: the query depth at the raw keypoint pixel, rejecting zeros and depth
+    edges like the map builder (``reloc.images.sample_depth_m``); estimated: the depth
+    of the matched map points in the estimated camera frame (``inlier_depths_m``) at
+    the same keypoints. (None, None, 0) without a valid reading.
+    """
+    if result.inlier_pairs is None or result.query_keypoints_px is None \
+            or len(result.inlier_pairs) == 0 or result.t_world_cam is None:
+        return None, None, 0
+    px = result.query_keypoints_px[result.inlier_pairs[:, 0], :2]
+    measured = sample_depth_m(depth_raw, px, depth_scale).astype(np.float64)
+    estimated = inlier_depths_m(data, result)
+    ok = np.isfinite(measured) & np.isfinite(estimated) & (estimated > 0)
+    if not ok.any():
+        return None, None, 0
+    return float(np.median(estimated[ok])), float(np.median(measured[ok])), int(ok.sum())
+
+
+def _best_view_gt(localizer: Localizer, result: Localization) -> np.ndarray:
+    if result.best_frame is None:
+        return _NAN7
+    return np.asarray(localizer.data.frames.t_world_cam[result.best_frame], np.float64)
+
+
+def _run_query(localizer: Localizer, root: Path, frame: Frame) -> QueryRecord:
+    cam = localizer.camera
+    size = (cam.width, cam.height)
+    image = read_gray(root / frame.rgb, expected_size=size)
+    gt = np.asarray(frame.t_world_cam, np.float64)
+    # no depth: the distance to the scene is then estimated from the map points
+    result = localizer.localize(QueryInput(image=image, name=frame.rgb,
+                                           timestamp_s=frame.timestamp_s, depth_raw=None,
+                                           gt_t_world_cam=gt))
+    rec = QueryRecord(rgb=frame.rgb, index=frame.index, timestamp_s=frame.timestamp_s,
+                      depth=frame.depth or "", gt_t_world_cam=gt, result=result,
+                      best_gt_t_world_cam=_best_view_gt(localizer, result))
+    if result.localized and frame.depth:
+        depth = read_depth(root / frame.depth, expected_size=size)
+        rec.distance_est_m, rec.distance_ref_m, rec.distance_n = scene_distances(
+            depth, result, localizer.data, cam.depth_scale)
+    return rec
+
+
+def _run_negative(localizer: Localizer, path: Path, folder: Path) -> QueryRecord:
+    cam = localizer.camera
+    image = read_gray(path, expected_size=(cam.width, cam.height))
+    stamp = timestamp_from_name(path)
+    result = localizer.localize(QueryInput(image=image, name=str(path), timestamp_s=stamp))
+    try:
+        name = str(path.relative_to(folder))
+    except ValueError:
+        name = str(path)
+    return QueryRecord(rgb=name, index=None, timestamp_s=stamp, depth="",
+                       gt_t_world_cam=_NAN7, result=result,
+                       best_gt_t_world_cam=_best_view_gt(localizer, result),
+                       false_accept=result.localized)
+
+
+def map_info(data: MapData) -> dict[str, Any]:
+    """A short JSON-ready description of the map (for summary.json)."""
+    counts = np.diff(data.feature_offsets)
+    return {
+        "path": None if data.path is None else str(Path(data.path).resolve()),
+        "sequence_name": data.sequence_name,
+        "sequence_dir": data.sequence_dir,
+        "n_frames": data.n_frames,
+        "n_heldout": len(data.heldout),
+        "holdout_every": data.holdout_every,
+        "holdout_offset": data.holdout_offset,
+        "n_features": int(counts.sum()),
+        "orb_config": data.orb_config.name,
+        "camera": data.camera.name,
+        "index_kind": data.index_kind or None,
+        "format_version": data.format_version,
+        "reloc_version": data.reloc_version,
+        "created_utc": data.created_utc,
+    }
+
+
+def evaluate(
+    sequence_dir: str | Path,
+    map_path_or_localizer: str | Path | Localizer,
+    *,
+    config: LocalizeConfig | None = None,
+    every: int = 1,
+    limit: int | None = None,
+    negatives_dir: str | Path | None = None,
+    progress: Callable[[Iterable], Iterable] | None = None,
+    max_dt_s: float | None = None,
+    camera: Camera | None = None,
+) -> EvaluationResult:
+    """Localize the query frames of ``sequence_dir`` (and the negatives) and measure.
+
+    map_path_or_localizer: a map file (loaded with ``config``, default
+    ``LocalizeConfig()``) or a ready ``Localizer`` (then ``config`` must be None or
+    equal to its config). every / limit: keep every N-th query, then the first N
+    (applied to the negatives as well). max_dt_s: association tolerance of depth and
+    ground truth (default: the map's, or ``DEFAULT_MAX_DT_S`` before the map is read).
+    progress: optional wrapper of the iterable of images (e.g. tqdm). camera: the query
+    camera when it differs from the map's (only with a map path). Raises
+    EvaluationError (or another RelocError) for bad input.
+    """
+    t_start = time.perf_counter()
+    if every < 1:
+        raise ValueError("every must be >= 1")
+    if limit is not None and limit < 1:
+        raise ValueError("limit must be >= 1 (or None)")
+    root = Path(sequence_dir)
+    neg_paths: list[Path] | None = None
+    neg_root: Path | None = None
+    if negatives_dir is not None:  # checked before the (slow) map loading
+        neg_root = Path(negatives_dir)
+        if root.exists() and neg_root.exists() and neg_root.resolve() == root.resolve():
+            raise EvaluationError("the negatives folder is the evaluated sequence itself",
+                                  where=neg_root, hint="negatives must show another scene")
+        neg_paths = _subsample(negative_images(neg_root), every, limit)
+    if isinstance(map_path_or_localizer, Localizer):
+        localizer = map_path_or_localizer
+        if config is not None and config != localizer.config:
+            raise ValueError("config differs from the given Localizer's config")
+        if camera is not None:
+            raise ValueError("pass camera to the Localizer, not to evaluate")
+        seq = load_sequence(sequence_dir, max_dt_s=max_dt_s or localizer.data.max_dt_s)
+    else:
+        # the folder first: a typo in it should not wait for the map to load
+        seq = load_sequence(sequence_dir, max_dt_s=max_dt_s or DEFAULT_MAX_DT_S)
+        localizer = load_localizer(map_path_or_localizer, config, camera)
+        if max_dt_s is None and localizer.data.max_dt_s != seq.max_dt_s:
+            seq = load_sequence(sequence_dir, max_dt_s=localizer.data.max_dt_s)
+    data = localizer.data
+    frames, source, left_out = select_queries(seq, data)
+    n_available = len(frames)
+    frames = _subsample(frames, every, limit)
+    if not frames:
+        raise EvaluationError(
+            "no query frames (frames with ground truth that are not in the map)",
+            where=seq.root)
+
+    tasks: list[tuple[str, Any]] = [("query", f) for f in frames]
+    tasks += [("negative", p) for p in (neg_paths or [])]
+    wrap = progress or (lambda it: it)
+    queries: list[QueryRecord] = []
+    negatives: list[QueryRecord] = []
+    for kind, item in wrap(tasks):
+        if kind == "query":
+            queries.append(_run_query(localizer, seq.root, item))
+        else:
+            assert neg_root is not None
+            negatives.append(_run_negative(localizer, item, neg_root))
+
+    est = np.array([q.est_t_world_cam for q in queries]).reshape(-1, 7)
+    gt = np.array([q.gt_t_world_cam for q in queries]).reshape(-1, 7)
+    best_gt = np.array([q.best_gt_t_world_cam for q in queries]).reshape(-1, 7)
+    trans, rot = metrics.pose_errors(est, gt)
+    hits = metrics.retrieval_hits(gt, best_gt)
+    localized = np.array([q.localized for q in queries], dtype=bool)
+    fa = metrics.false_accept_mask(localized, trans, rot)
+    for i, q in enumerate(queries):
+        q.trans_err_m, q.rot_err_deg = float(trans[i]), float(rot[i])
+        q.recall_hit, q.false_accept = bool(hits[i]), bool(fa[i])
+
+    def column(key: str) -> np.ndarray:
+        return metrics.as_float([q.gt_value(key) for q in queries])
+
+    summary = metrics.summarize_queries(
+        localized=localized, trans_err_m=trans, rot_err_deg=rot, recall_hit=hits,
+        timings_ms=[q.result.timings_ms for q in queries],
+        theta_deg=column("theta_deg"),
+        homography_rot_err_deg=column("homography_rot_err_deg"),
+        essential_rot_err_deg=column("essential_rot_err_deg"),
+        distance_err_m=metrics.as_float([q.distance_err_m for q in queries]),
+        negatives_localized=(None if neg_paths is None
+                             else np.array([n.localized for n in negatives], dtype=bool)),
+    )
+    summary.update({
+        "reloc_version": __version__,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "sequence": {"dir": str(seq.root.resolve()), "name": seq.name,
+                     "n_frames": len(seq.frames), "max_dt_s": seq.max_dt_s},
+        "queries": {"source": source, "n_available": n_available, "every": every,
+                    "limit": limit, "left_out": left_out,
+                    "with_depth": sum(bool(f.depth) for f in frames)},
+        "negatives_dir": None if neg_root is None else str(neg_root.resolve()),
+        "map": map_info(data),
+        "config": dataclasses.asdict(localizer.config),
+        "query_camera": localizer.camera.name,
+        "thresholds": {
+            "false_accept": {"m": metrics.FALSE_ACCEPT_M, "deg": metrics.FALSE_ACCEPT_DEG},
+            "recall_at_1": {"m": metrics.RECALL_M, "deg": metrics.RECALL_DEG},
+            "within": {name: {"m": m, "deg": d} for name, m, d in metrics.WITHIN_THRESHOLDS},
+        },
+        "seconds": time.perf_counter() - t_start,
+    })
+    logger.info("evaluated %d queries of %s: %d localized", len(queries), seq.root,
+                summary["n_localized"])
+    return EvaluationResult(
+        summary=summary, queries=queries, negatives=None if neg_paths is None else negatives,
+        sequence_dir=seq.root, sequence_name=seq.name,
+        map_positions_xyz=np.asarray(data.frames.t_world_cam[:, :3], np.float64),
+    )
+
+
+# ---------------------------------------------------------------------------- demo
+
+DEMO_MARKER = ".reloc-demo"
+
+
+@dataclass
+class DemoResult:
+    """What ``run_demo`` wrote and measured."""
+
+    out_dir: Path
+    sequence_dir: Path
+    map_path: Path
+    report_dir: Path
+    holdout_every: int
+    result: EvaluationResult
+    seconds: float
+
+
+def _ordinal(n: int) -> str:
+    """1st, 2nd, 3rd, 4th, ..., 11th, 12th, 13th, 21st."""
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
+def _prepare_demo_dir(out_dir: Path) -> None:
+    """Create ``out_dir``, replacing an earlier demo's output; refuse anything else."""
+    import shutil
+
+    if out_dir.exists() or out_dir.is_symlink():
+        if not out_dir.is_dir() or out_dir.is_symlink():
+            raise EvaluationError("exists and is not a folder", where=out_dir)
+        if any(out_dir.iterdir()):
+            if not (out_dir / DEMO_MARKER).is_file():
+                raise EvaluationError(
+                    "folder exists and was not written by reloc demo; refusing to replace it",
+                    where=out_dir, hint="pass --out with a new folder")
+            shutil.rmtree(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / DEMO_MARKER).write_text(
+            "written by reloc demo; the whole folder is replaced by the next demo run\n",
+            encoding="utf-8")
+    except OSError as exc:
+        raise EvaluationError(f"cannot create folder: {exc.strerror or exc}",
+                              where=out_dir) from exc
+
+
+def run_demo(
+    out_dir: str | Path = "reloc-demo",
+    *,
+    seed: int = 0,
+    n_frames: int = 100,
+    holdout_every: int = 5,
+    config: LocalizeConfig | None = None,
+    progress: Callable[[Iterable], Iterable] | None = None,
+    plots: bool = True,
+    notify: Callable[[str], None] | None = None,
+) -> DemoResult:
+    """The whole job on a synthetic sequence: synthesize ``n_frames`` (seed ``seed``)
+    into ``out_dir/synthetic_room``, build ``out_dir/map.h5`` with every
+    ``holdout_every``-th frame held out, evaluate those frames and write the report to
+    ``out_dir/report``. ``out_dir`` belongs to the demo: a previous demo's folder
+    (marked by ``.reloc-demo``) is replaced, any other non-empty folder is refused.
+    notify: called with a line of text before each step (e.g. to print it)."""
+    from reloc.build import build_map, default_jobs
+    from reloc.report import write_report
+    from reloc.synth import synthesize_sequence
+
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    config = config or LocalizeConfig()
+    if n_frames < 2 * holdout_every:
+        raise EvaluationError(f"the demo needs at least {2 * holdout_every} frames",
+                              where="--frames")
+    say = notify or (lambda text: None)
+    _prepare_demo_dir(out_dir)
+    seq_dir = out_dir / "synthetic_room"
+    map_path = out_dir / "map.h5"
+    report_dir = out_dir / "report"
+    say(f"synthesizing {n_frames} frames (seed {seed}) into {seq_dir}")
+    synthesize_sequence(seq_dir, n_frames=n_frames, seed=seed)
+    index_kind = "none"
+    if config.retrieval == "index":
+        from reloc.index import DEFAULT_INDEX
+
+        index_kind = DEFAULT_INDEX
+    say(f"building {map_path}, every {_ordinal(holdout_every)} frame held out")
+    build_map(seq_dir, map_path, holdout_every=holdout_every, holdout_offset=0,
+              jobs=min(default_jobs(), 4), index=index_kind)
+    say("localizing the held-out frames")
+    result = evaluate(seq_dir, map_path, config=config, progress=progress)
+    say(f"writing {report_dir}")
+    write_report(result, report_dir, plots=plots)
+    return DemoResult(out_dir=out_dir, sequence_dir=seq_dir, map_path=map_path,
+                      report_dir=report_dir, holdout_every=holdout_every, result=result,
+                      seconds=time.perf_counter() - t0)

@@ -1,0 +1,217 @@
+"""reloc.metrics on fabricated results with known answers."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from reloc import metrics
+from reloc.geometry import quat_angle_deg
+
+
+def _q(axis, deg) -> np.ndarray:
+    """xyzw quaternion of a rotation by ``deg`` about ``axis``."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return Rotation.from_rotvec(np.radians(deg) * axis).as_quat()
+
+
+def _pose(xyz, q) -> np.ndarray:
+    return np.concatenate([np.asarray(xyz, float), np.asarray(q, float)])
+
+
+# --------------------------------------------------------------------- rotations
+
+
+def test_quat_angle_sign_invariant():
+    q = _q([1, 2, 3], 37.0)
+    a = metrics.quat_angles_deg(np.stack([q, q, -q]), np.stack([-q, q, q]))
+    np.testing.assert_allclose(a, 0.0, atol=1e-6)
+    # q vs -q of a different rotation: the same angle either way
+    p = _q([0, 0, 1], 20.0)
+    b = metrics.quat_angles_deg(np.stack([q, q, -q, -q]), np.stack([p, -p, p, -p]))
+    np.testing.assert_allclose(b, b[0], atol=1e-9)
+    assert b[0] == pytest.approx(quat_angle_deg(q, p), abs=1e-9)
+
+
+@pytest.mark.parametrize("deg", [0.0, 1e-4, 0.5, 45.0, 90.0, 179.0, 179.9, 179.999, 180.0])
+def test_quat_angle_known_angles(deg):
+    identity = np.array([0.0, 0.0, 0.0, 1.0])
+    q = _q([0.3, -1.0, 0.2], deg) if deg > 0 else identity
+    got = metrics.quat_angles_deg(q[None], identity[None])[0]
+    assert got == pytest.approx(deg, abs=1e-6)
+    # the order does not matter, nor the sign of either quaternion
+    assert metrics.quat_angles_deg(-identity[None], q[None])[0] == pytest.approx(deg, abs=1e-6)
+
+
+def test_quat_angle_near_180_between_two_rotations():
+    # 179.5 deg apart but each far from identity: R_b = R_a * Rz(179.5)
+    a = Rotation.from_rotvec([0.4, -0.2, 1.1])
+    b = a * Rotation.from_rotvec([0.0, 0.0, np.radians(179.5)])
+    got = metrics.quat_angles_deg(a.as_quat()[None], b.as_quat()[None])[0]
+    assert got == pytest.approx(179.5, abs=1e-6)
+    # rotations of 170 and -170 deg about one axis are 20 deg apart, not 340
+    c, d = _q([0, 1, 0], 170.0), _q([0, 1, 0], -170.0)
+    assert metrics.quat_angles_deg(c[None], d[None])[0] == pytest.approx(20.0, abs=1e-6)
+
+
+def test_quat_angle_matches_scipy_and_geometry():
+    rng = np.random.default_rng(3)
+    a = Rotation.random(200, random_state=rng)
+    b = Rotation.random(200, random_state=rng)
+    got = metrics.quat_angles_deg(a.as_quat(), b.as_quat())
+    want = np.degrees((a.inv() * b).magnitude())
+    np.testing.assert_allclose(got, want, atol=1e-7)
+    for i in range(5):
+        assert got[i] == pytest.approx(quat_angle_deg(a[i].as_quat(), b[i].as_quat()), abs=1e-9)
+
+
+def test_quat_angle_unnormalised_nan_and_shape():
+    q = _q([1, 0, 0], 30.0)
+    assert metrics.quat_angles_deg((3 * q)[None], q[None])[0] == pytest.approx(0.0, abs=1e-6)
+    out = metrics.quat_angles_deg(np.array([[np.nan] * 4, q]), np.array([q, q]))
+    assert math.isnan(out[0]) and out[1] == pytest.approx(0.0, abs=1e-6)
+    assert metrics.quat_angles_deg(np.zeros((0, 4)), np.zeros((0, 4))).shape == (0,)
+    with pytest.raises(ValueError):
+        metrics.quat_angles_deg(np.zeros((2, 4)), np.zeros((3, 4)))
+
+
+def test_pose_errors():
+    q = _q([0, 0, 1], 10.0)
+    est = np.stack([_pose([3, 4, 0], q), _pose([0, 0, 0], -q), np.full(7, np.nan)])
+    gt = np.stack([_pose([0, 0, 0], q), _pose([0, 0, 1], _q([0, 0, 1], 12.0)),
+                   _pose([0, 0, 0], q)])
+    t, r = metrics.pose_errors(est, gt)
+    np.testing.assert_allclose(t[:2], [5.0, 1.0])
+    np.testing.assert_allclose(r[:2], [0.0, 2.0], atol=1e-6)
+    assert math.isnan(t[2]) and math.isnan(r[2])
+
+
+# -------------------------------------------------------------------- statistics
+
+
+def test_error_stats_known():
+    s = metrics.error_stats([4.0, 1.0, np.nan, 3.0, None, 2.0])
+    assert s["n"] == 4
+    assert s["median"] == pytest.approx(2.5)
+    assert s["mean"] == pytest.approx(2.5)
+    assert s["rmse"] == pytest.approx(math.sqrt((1 + 4 + 9 + 16) / 4))
+    assert s["p90"] == pytest.approx(3.7)  # linear interpolation: 3 + 0.7 * (4 - 3)
+    assert s["max"] == 4.0
+
+
+@pytest.mark.parametrize("values", [[], [np.nan, np.nan], np.zeros(0), [None]])
+def test_error_stats_empty(values):
+    s = metrics.error_stats(values)
+    assert s == {"n": 0, "median": None, "mean": None, "rmse": None, "p90": None, "max": None}
+    assert metrics.latency_stats(values) == {"median": None, "p95": None}
+
+
+def test_latency_and_stage_stats():
+    s = metrics.latency_stats(np.arange(1, 101, dtype=float))
+    assert s["median"] == pytest.approx(50.5)
+    assert s["p95"] == pytest.approx(95.05)
+    st = metrics.stage_stats([{"extract": 1.0, "retrieve": 10.0}, {"extract": 3.0}])
+    assert set(st) == set(metrics.STAGES)
+    assert st["extract"]["median"] == pytest.approx(2.0)
+    assert st["retrieve"]["median"] == pytest.approx(5.0)  # missing stage = 0 ms
+    assert st["pose"]["median"] == 0.0
+    assert metrics.stage_stats([])["verify"] == {"median": None, "p95": None}
+
+
+def test_within_fractions_denominator_is_all_queries():
+    t = np.array([0.005, 0.01, 0.015, 0.04, 0.5, np.nan, np.nan, 0.001])
+    r = np.array([0.5, 1.0, 0.5, 4.0, 0.1, np.nan, np.nan, 3.0])
+    w = metrics.within_fractions(t, r)
+    assert list(w) == ["1cm_1deg", "2cm_2deg", "5cm_5deg", "10cm_10deg"]
+    # 1cm/1deg: rows 0 and 1 (inclusive bounds); row 7 fails on rotation
+    assert w["1cm_1deg"] == pytest.approx(2 / 8)
+    assert w["2cm_2deg"] == pytest.approx(3 / 8)
+    assert w["5cm_5deg"] == pytest.approx(5 / 8)
+    assert w["10cm_10deg"] == pytest.approx(5 / 8)
+    assert all(v is None for v in metrics.within_fractions([], []).values())
+
+
+def test_false_accepts():
+    loc = np.array([True, True, True, True, False, True])
+    t = np.array([0.01, 0.26, 0.01, 0.25, 5.0, np.nan])
+    r = np.array([1.0, 1.0, 10.5, 10.0, 90.0, np.nan])
+    fa = metrics.false_accept_mask(loc, t, r)
+    # off in translation, off in rotation; the bounds are not false accepts; a no-match
+    # is never one; unknown error (no ground truth) is not counted
+    assert fa.tolist() == [False, True, True, False, False, False]
+
+
+def test_retrieval_hits():
+    q = _q([0, 1, 0], 40.0)
+    query = np.stack([_pose([0, 0, 0], q)] * 5)
+    best = np.stack([
+        _pose([0.3, 0.0, 0.0], -q),                      # same orientation (sign flipped)
+        _pose([0.0, 0.6, 0.0], q),                       # too far
+        _pose([0.0, 0.0, 0.0], _q([0, 1, 0], 71.0)),     # 31 deg off
+        _pose([0.0, 0.0, 0.5], _q([0, 1, 0], 70.0)),     # on both bounds: a hit
+        np.full(7, np.nan),                              # no best view: a miss
+    ])
+    assert metrics.retrieval_hits(query, best).tolist() == [True, False, False, True, False]
+
+
+def test_distance_errors_signed():
+    d = metrics.distance_errors([1.0, 2.0, None, np.nan], [1.1, 1.5, 1.0, 1.0])
+    np.testing.assert_allclose(d[:2], [-0.1, 0.5])
+    assert np.isnan(d[2:]).all()
+
+
+# ----------------------------------------------------------------------- summary
+
+
+def _summary(n_loc_err, n_nomatch, negatives=None):
+    errs = list(n_loc_err)
+    n = len(errs) + n_nomatch
+    loc = np.array([True] * len(errs) + [False] * n_nomatch)
+    t = np.array([e[0] for e in errs] + [np.nan] * n_nomatch)
+    r = np.array([e[1] for e in errs] + [np.nan] * n_nomatch)
+    timings = [{"total": 100.0 + i, **{s: 1.0 for s in metrics.STAGES}} for i in range(n)]
+    return metrics.summarize_queries(
+        localized=loc, trans_err_m=t, rot_err_deg=r, recall_hit=loc.copy(), timings_ms=timings,
+        theta_deg=np.full(n, 3.0), homography_rot_err_deg=np.full(n, 0.5),
+        essential_rot_err_deg=np.full(n, 0.25), distance_err_m=np.full(n, -0.02),
+        negatives_localized=negatives)
+
+
+def test_summarize_queries_counts():
+    s = _summary([(0.005, 0.5), (0.03, 0.2), (0.4, 1.0), (0.01, 12.0)], 2,
+                 negatives=np.array([False, True, False]))
+    assert (s["n_queries"], s["n_localized"], s["n_no_match"]) == (6, 4, 2)
+    assert s["n_false_accepts_queries"] == 2
+    assert s["n_false_accepts"] == 3  # two bad poses + one accepted negative
+    assert s["negatives"] == {"n": 3, "n_accepted": 1, "rate": pytest.approx(1 / 3)}
+    assert s["recall_at_1"] == pytest.approx(4 / 6)
+    assert s["localized_rate"] == pytest.approx(4 / 6)
+    assert s["trans_err_m"]["n"] == 4
+    assert s["trans_err_m"]["median"] == pytest.approx(0.02)
+    assert s["within"]["1cm_1deg"] == pytest.approx(1 / 6)
+    assert s["distance_err_m"]["median"] == pytest.approx(0.02)  # absolute values
+    assert s["latency_ms"]["median"] == pytest.approx(102.5)
+    assert s["stage_ms"]["extract"]["median"] == 1.0
+
+
+def test_summarize_queries_empty_and_all_failed_are_json_safe():
+    for s in (_summary([], 0), _summary([], 3)):
+        text = json.dumps(s, allow_nan=False)  # no NaN sneaks into the JSON
+        back = json.loads(text)
+        assert back["trans_err_m"]["median"] is None
+        assert back["rot_err_deg"]["rmse"] is None
+        assert back["negatives"] is None
+        assert back["n_false_accepts"] == 0
+    s = _summary([], 3)
+    assert s["within"]["10cm_10deg"] == 0.0 and s["recall_at_1"] == 0.0
+    assert _summary([], 0)["recall_at_1"] is None
+
+
+def test_summarize_queries_length_mismatch():
+    with pytest.raises(ValueError):
+        metrics.summarize_queries(localized=[True], trans_err_m=[0.0, 1.0], rot_err_deg=[0.0],
+                                  recall_hit=[True], timings_ms=[{}])
