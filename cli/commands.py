@@ -7,9 +7,9 @@ import json
 from pathlib import Path
 
 import click
+from reloc.cli.main import FiniteFloatRange, cli, configure_logging, human_bytes, progress_bar
 
 from reloc.camera import PRESETS
-from reloc.cli.main import cli, configure_logging, human_bytes, progress_bar
 
 
 def verbosity_options(func):
@@ -33,6 +33,19 @@ def _quiet() -> bool:
     return bool(ctx.obj and ctx.obj.get("quiet"))
 
 
+def _check_index(kind: str | None) -> str | None:
+    """--index must be "none" or a kind reloc.index knows (checked before any work)."""
+    if kind is None or kind == "none":
+        return kind
+    try:
+        from reloc.index import INDEX_KINDS
+    except ImportError:
+        INDEX_KINDS = ()
+    if kind not in INDEX_KINDS:
+        raise click.BadParameter(f"{kind!r} is not one of: " + ", ".join(("none", *INDEX_KINDS)))
+    return kind
+
+
 CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YAML file "
                "(default: SEQUENCE_DIR/camera.yaml, else the preset named by the folder).")
 
@@ -45,11 +58,11 @@ CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YA
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
               help="Map file to write (HDF5).")
 @click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml", help=CAMERA_HELP)
-@click.option("--features", type=click.IntRange(min=1), default=1000, show_default=True,
-              help="ORB features per frame.")
+@click.option("--features", type=click.IntRange(min=1, max=100_000), default=1000,
+              show_default=True, help="ORB features per frame.")
 @click.option("--levels", type=click.IntRange(min=1, max=32), default=8, show_default=True,
               help="ORB pyramid levels.")
-@click.option("--scale-factor", type=click.FloatRange(min=1.0, min_open=True, max=4.0),
+@click.option("--scale-factor", type=FiniteFloatRange(min=1.0, min_open=True, max=4.0),
               default=1.2, show_default=True, help="ORB pyramid scale factor.")
 @click.option("--fast-threshold", type=click.IntRange(min=1, max=255), default=20,
               show_default=True, help="ORB FAST threshold.")
@@ -57,11 +70,12 @@ CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YA
               help="Hold out frames with index %% N == K (the queries of reloc evaluate).")
 @click.option("--holdout-offset", type=click.IntRange(min=0), default=0, show_default=True,
               help="K in --holdout-every.")
-@click.option("--max-dt", type=click.FloatRange(min=0.0, min_open=True, max=1.0), default=0.02,
+@click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0), default=0.02,
               show_default=True, help="Association tolerance in seconds (depth and ground truth).")
-@click.option("--index", "index_kind", default=None,
-              help="Retrieval index stored in the map (see reloc query --retrieval).")
-@click.option("--jobs", type=click.IntRange(min=1), default=None,
+@click.option("--index", "index_kind", default=None, callback=lambda c, p, v: _check_index(v),
+              help="Retrieval index stored in the map (see reloc query --retrieval): "
+              "none or a kind of reloc.index.")
+@click.option("--jobs", type=click.IntRange(min=1, max=256), default=None,
               help="Worker processes for feature extraction [default: number of cores].")
 @click.option("--overwrite", is_flag=True, help="Replace an existing map.")
 @verbosity_options
@@ -71,9 +85,14 @@ def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, 
     from reloc.build import build_map, default_jobs
     from reloc.features import OrbConfig
 
+    ctx = click.get_current_context()
+    offset_given = ctx.get_parameter_source("holdout_offset") not in (
+        click.core.ParameterSource.DEFAULT, None)
+    if holdout_every is None and offset_given:
+        raise click.BadParameter("needs --holdout-every", param_hint="'--holdout-offset'")
     if holdout_every and holdout_offset >= holdout_every:
-        raise click.BadParameter(f"must be smaller than --holdout-every ({holdout_every})",
-                                 param_hint="--holdout-offset")
+        raise click.BadParameter(f"{holdout_offset} is not smaller than --holdout-every "
+                                 f"({holdout_every})", param_hint="'--holdout-offset'")
     if index_kind is None:
         try:
             from reloc.index import DEFAULT_INDEX as index_kind

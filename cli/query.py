@@ -9,8 +9,8 @@ from pathlib import Path
 
 import click
 import numpy as np
+from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, FiniteFloatRange, cli
 
-from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
 from reloc.errors import FormatError, ImageError, RelocError
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
@@ -38,10 +38,24 @@ def iter_image_paths(images: tuple[str, ...], from_list: Path | None) -> Iterato
             lines = from_list.read_text(encoding="utf-8").splitlines()
         except OSError as exc:
             raise FormatError(f"cannot read list: {exc.strerror}", where=from_list) from None
+        except UnicodeDecodeError as exc:
+            raise FormatError(f"list is not UTF-8 text (byte offset {exc.start})",
+                              where=from_list) from None
         for line in lines:
             line = line.strip()
             if line and not line.startswith("#"):
                 yield from expand(line)
+
+
+DRAW_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+def _check_draw_path(value: Path | None) -> Path | None:
+    """--draw must name an image file OpenCV can write (checked before any work)."""
+    if value is not None and value.suffix.lower() not in DRAW_SUFFIXES:
+        raise click.BadParameter(f"{str(value)!r} needs an image suffix ("
+                                 + ", ".join(sorted(DRAW_SUFFIXES)) + ")")
+    return value
 
 
 def _fmt_vec(v, digits: int = 4) -> str:
@@ -106,24 +120,25 @@ def format_human(d: dict) -> str:
               show_default=True, help="Candidate retrieval: binary index or every frame in turn.")
 @click.option("--top-k", type=click.IntRange(min=1, max=100), default=5, show_default=True,
               help="Candidate views verified geometrically.")
-@click.option("--ratio", type=click.FloatRange(min=0.0, min_open=True, max=1.0), default=0.8,
+@click.option("--ratio", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0), default=0.8,
               show_default=True, help="Lowe ratio of the Hamming matching.")
 @click.option("--mutual", is_flag=True, help="Require mutual nearest neighbours.")
 @click.option("--min-matches", type=click.IntRange(min=4), default=15, show_default=True,
               help="Matches a candidate needs to be verified.")
 @click.option("--min-inliers", type=click.IntRange(min=4), default=50, show_default=True,
               help="PnP inliers needed to accept a pose.")
-@click.option("--min-match-ratio", type=click.FloatRange(min=0.0, max=1.0), default=0.0,
+@click.option("--min-match-ratio", type=FiniteFloatRange(min=0.0, max=1.0), default=0.0,
               show_default=True,
               help="Seed paper's rule: no match below this fraction of matched keypoints (0=off).")
-@click.option("--ransac-px", type=click.FloatRange(min=0.0, min_open=True, max=50.0), default=3.0,
+@click.option("--ransac-px", type=FiniteFloatRange(min=0.0, min_open=True, max=50.0), default=3.0,
               show_default=True, help="PnP and homography RANSAC threshold in pixels.")
 @click.option("--depth", "depth_path", type=click.Path(path_type=Path), default=None,
               help="Depth PNG of the query (single image): distance from measured depth.")
 @click.option("--groundtruth", type=click.Path(path_type=Path), default=None,
               help="TUM trajectory: compare with the pose at the timestamp in the file name.")
 @click.option("--json", "as_json", is_flag=True, help="One JSON object per image (JSON lines).")
-@click.option("--draw", type=click.Path(path_type=Path), default=None,
+@click.option("--draw", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              callback=lambda ctx, param, value: _check_draw_path(value),
               help="Write query and best view side by side with the 20 best inlier matches.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Parallel queries (threads).")
@@ -141,6 +156,10 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
 
     if not images and from_list is None:
         raise click.UsageError("give at least one IMAGE, a folder, - (stdin) or --from-list")
+    single = len(images) == 1 and images[0] != "-" and from_list is None \
+        and not Path(images[0]).is_dir()
+    if (depth_path or draw) and not single:
+        raise click.UsageError("--depth and --draw take a single IMAGE")
     config = LocalizeConfig(retrieval=retrieval, top_k=top_k, ratio=ratio, mutual=mutual,
                             min_matches=min_matches, min_inliers=min_inliers,
                             min_match_ratio=min_match_ratio, pnp_ransac_px=ransac_px,
@@ -149,10 +168,6 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
     localizer = load_localizer(map_path, config, cam)
     runner = QueryRunner(localizer, groundtruth=groundtruth)
     paths = iter_image_paths(images, from_list)
-    single = len(images) == 1 and images[0] != "-" and from_list is None \
-        and not Path(images[0]).is_dir()
-    if (depth_path or draw) and not single:
-        raise click.UsageError("--depth and --draw take a single IMAGE")
     n_done = n_localized = 0
     last = None
     for path, result in runner.run(paths, depth_path=depth_path, jobs=jobs):

@@ -9,10 +9,13 @@ offset`` are held out: recorded in the map but not mapped.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
+import signal
+import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,12 +76,59 @@ def frame_features(
     )
 
 
-def _worker_init() -> None:
+def _worker_init(parent_pid: int | None = None) -> None:
+    # Ctrl-C reaches every process of the terminal's process group; only the parent
+    # handles it (and stops the workers), so the workers print no tracebacks
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)
+    if parent_pid is not None:
+        threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
 
 
-def _worker(args: tuple[Path, Frame, Camera, OrbConfig]) -> Features:
-    return frame_features(*args)
+def _exit_with_parent(parent_pid: int) -> None:
+    """A worker whose parent died (SIGKILL) would wait for work forever: exit instead."""
+    import os
+
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    os._exit(1)
+
+
+def _worker_chunk(tasks: list[tuple[Path, Frame, Camera, OrbConfig]]) -> list[Features]:
+    return [frame_features(*t) for t in tasks]
+
+
+@contextlib.contextmanager
+def _workers_ignore_sigint() -> Iterator[None]:
+    """While worker processes start: they inherit SIGINT ignored, so a Ctrl-C during
+    their start-up (before ``_worker_init``) cannot kill them with a traceback. SIGINT
+    is blocked meanwhile, so one that arrives is delivered to us afterwards."""
+    try:
+        old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    except (AttributeError, ValueError, OSError):
+        old_mask = None
+    try:
+        old_handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except (ValueError, OSError):  # not the main thread
+        old_handler = None
+    try:
+        yield
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+        if old_mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop at once (Ctrl-C, or a worker's error): terminate the workers instead of
+    waiting for the queued frames. Futures are not cancelled first -- Python 3.11's
+    pool then fails with InvalidStateError in its manager thread."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(Exception):
+            proc.terminate()
+    with contextlib.suppress(Exception):
+        pool.shutdown(wait=True)
 
 
 def _run(
@@ -88,11 +138,32 @@ def _run(
     wrap = progress or (lambda it: it)
     if jobs <= 1 or len(tasks) < 2:
         return [frame_features(*t) for t in wrap(tasks)]
+    jobs = min(jobs, len(tasks))
+    chunk = max(1, min(16, len(tasks) // (4 * jobs)))
     # spawn, not fork: forking a process whose OpenCV thread pool has run deadlocks
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init, mp_context=ctx) as pool:
-        chunk = max(1, min(16, len(tasks) // (4 * jobs)))
-        return list(wrap(pool.map(_worker, tasks, chunksize=chunk)))
+    with _workers_ignore_sigint():
+        pool = ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init,
+                                   initargs=(multiprocessing.current_process().pid,),
+                                   mp_context=ctx)
+        try:
+            futures = [pool.submit(_worker_chunk, tasks[i:i + chunk])
+                       for i in range(0, len(tasks), chunk)]
+        except BaseException:
+            _stop_pool(pool)
+            raise
+
+    def results() -> Iterator[Features]:
+        for fut in futures:
+            yield from fut.result()
+
+    try:
+        out = list(wrap(results()))
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
+    return out
 
 
 def default_jobs() -> int:

@@ -184,7 +184,8 @@ def parse_camera_yaml(text: str, source: str = "<camera yaml>") -> Camera:
         try:
             value = float(token)
         except ValueError:
-            raise FormatError(f"{key} is not a number: {token!r}", where=f"{source}:{lineno}") from None
+            raise FormatError(f"{key} is not a number: {token!r}",
+                              where=f"{source}:{lineno}") from None
         if not math.isfinite(value):
             raise FormatError(f"{key} is not finite: {token!r}", where=f"{source}:{lineno}")
         values[_YAML_KEYS[key]] = value
@@ -217,8 +218,13 @@ def load_camera_yaml(path: str | Path) -> Camera:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CameraError("camera file not found", where=path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CameraError(f"cannot read camera file: {exc}", where=path) from None
+    except IsADirectoryError:
+        raise CameraError("is a folder, expected a camera YAML file", where=path) from None
+    except UnicodeDecodeError as exc:
+        raise FormatError(f"not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                          f"{exc.start})", where=path) from None
+    except OSError as exc:
+        raise CameraError(f"cannot read camera file: {exc.strerror or exc}", where=path) from None
     return parse_camera_yaml(text, source=str(path))
 
 
@@ -242,8 +248,15 @@ def resolve_camera(spec: str | Camera | None, sequence_dir: str | Path | None = 
     if spec:
         if spec in PRESETS:
             return PRESETS[spec]
-        if Path(spec).is_file():
+        path = Path(spec)
+        if path.is_file():
             return load_camera_yaml(spec)
+        if path.is_dir():
+            raise CameraError("is a folder, expected a camera YAML file", where=path,
+                              hint="use fr1, fr2, fr3 or the path of a camera YAML file")
+        if path.suffix.lower() in (".yaml", ".yml") or len(path.parts) > 1:
+            raise CameraError("camera file not found", where=path,
+                              hint="use fr1, fr2, fr3 or the path of a camera YAML file")
         raise CameraError(
             f"unknown camera {spec!r}", where="--camera",
             hint="use fr1, fr2, fr3 or the path of a camera YAML file",

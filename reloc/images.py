@@ -7,13 +7,22 @@ reading); ``depth_to_m`` converts them to float32 metres with NaN for no reading
 
 from __future__ import annotations
 
+import contextlib
+import logging
+import os
+import re
+import tempfile
+import threading
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from reloc.errors import ImageError
+
+logger = logging.getLogger(__name__)
 
 
 def _read_bytes(path: Path) -> np.ndarray:
@@ -23,11 +32,85 @@ def _read_bytes(path: Path) -> np.ndarray:
         raise ImageError("image not found", where=path) from None
     except IsADirectoryError:
         raise ImageError("is a folder, expected an image file", where=path) from None
-    except OSError as exc:
-        raise ImageError(f"cannot read: {exc.strerror}", where=path) from None
+    except (OSError, ValueError) as exc:  # ValueError: NUL in the path
+        raise ImageError(f"cannot read: {getattr(exc, 'strerror', None) or exc}",
+                         where=path) from None
     if not data:
         raise ImageError("empty file (0 bytes)", where=path)
     return np.frombuffer(data, dtype=np.uint8)
+
+
+MAX_PIXELS = 1 << 26  # 67 Mpx: far beyond any camera here; guards against decompression bombs
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_size(buf: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a PNG header, None if ``buf`` is not a PNG."""
+    head = buf[:24].tobytes()
+    if len(head) < 24 or not head.startswith(_PNG_SIGNATURE) or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+# What libpng / libjpeg / libtiff / OpenCV print on stderr (file descriptor 2) while decoding
+_DECODER_LINE = re.compile(r"^(libpng|libjpeg|libtiff|Corrupt JPEG|Premature end of JPEG|"
+                           r"Invalid (JPEG|SOS)|Bogus|TIFF|\[ ?WARN|\[ ?ERROR|JPEG )")
+_fd2_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def _decoder_messages() -> Iterator[list[str]]:
+    """Collect what C decoders print on file descriptor 2 instead of letting it reach
+    the terminal (the CLI promises one line per error). Anything else written to fd 2
+    meanwhile (another thread) is passed on afterwards."""
+    lines: list[str] = []
+    with _fd2_lock:  # dup(2) inside the lock: another thread may have fd 2 redirected
+        try:
+            tmp = tempfile.TemporaryFile()
+        except OSError:  # no temporary space: let the messages through
+            yield lines
+            return
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all
+            tmp.close()
+            yield lines
+            return
+        with tmp:
+            try:
+                os.dup2(tmp.fileno(), 2)
+                yield lines
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                tmp.seek(0)
+                other = []
+                for line in tmp.read().decode("utf-8", "replace").splitlines(keepends=True):
+                    (lines if _DECODER_LINE.match(line) else other).append(line)
+                lines[:] = [" ".join(ln.split()) for ln in lines if ln.strip()]
+                if other:
+                    with contextlib.suppress(OSError):
+                        os.write(2, "".join(other).encode())
+
+
+def _decode(buf: np.ndarray, flags: int, path: Path, what: str = "image") -> np.ndarray:
+    """cv2.imdecode with every failure turned into ImageError (decoder messages included)."""
+    size = _png_size(buf)
+    if size is not None and size[0] * size[1] > MAX_PIXELS:
+        raise ImageError(f"PNG header claims {size[0]}x{size[1]} pixels, too large "
+                         f"(at most {MAX_PIXELS} pixels)", where=path)
+    failure = None
+    with _decoder_messages() as messages:
+        try:
+            img = cv2.imdecode(buf, flags)
+        except cv2.error as exc:
+            img, failure = None, " ".join(str(exc).split())[-160:]
+    if img is None or img.size == 0:
+        detail = failure or "; ".join(messages)[:160] or "corrupt, truncated or unknown format"
+        raise ImageError(f"not a readable {what} ({detail})", where=path)
+    for msg in messages:
+        logger.warning("%s: %s", path, msg)
+    return img
 
 
 def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
@@ -37,17 +120,20 @@ def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None) ->
     16-bit colour images are scaled to 8 bits.
     """
     path = Path(path)
-    buf = _read_bytes(path)
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ImageError("not a readable image (corrupt, truncated or unknown format)", where=path)
+    img = _decode(_read_bytes(path), cv2.IMREAD_UNCHANGED, path)
     if img.dtype == np.uint16:
         img = (img / 257.0).round().astype(np.uint8)
     elif img.dtype != np.uint8:
-        raise ImageError(f"unsupported pixel type {img.dtype}", where=path)
+        raise ImageError(f"unsupported pixel type {img.dtype}", where=path,
+                         hint="pass an 8- or 16-bit colour or grayscale image")
     if img.ndim == 3:
-        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
-        img = cv2.cvtColor(img, code) if img.shape[2] in (3, 4) else img[:, :, 0]
+        if img.shape[2] in (3, 4):
+            code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+            img = cv2.cvtColor(img, code)
+        else:
+            img = img[:, :, 0]
+    elif img.ndim != 2:
+        raise ImageError(f"unsupported image shape {img.shape}", where=path)
     _check_size(img, expected_size, path)
     return np.ascontiguousarray(img)
 
@@ -55,19 +141,15 @@ def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None) ->
 def read_color(path: str | Path) -> np.ndarray:
     """Read an image as uint8 BGR (H, W, 3) (for drawing)."""
     path = Path(path)
-    img = cv2.imdecode(_read_bytes(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ImageError("not a readable image (corrupt, truncated or unknown format)", where=path)
-    return img
+    return _decode(_read_bytes(path), cv2.IMREAD_COLOR, path)
 
 
 def read_depth(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """Read a 16-bit single-channel depth PNG as uint16 (H, W)."""
     path = Path(path)
-    img = cv2.imdecode(_read_bytes(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ImageError("not a readable depth image (corrupt, truncated or unknown format)",
-                         where=path)
+    img = _decode(_read_bytes(path), cv2.IMREAD_UNCHANGED, path, what="depth image")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
     if img.ndim != 2:
         raise ImageError(f"depth image has {img.shape[2]} channels, expected 1", where=path,
                          hint="pass the 16-bit depth PNG, not the colour image")

@@ -379,5 +379,14 @@ def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,
     from reloc.mapdb import read_map
 
     config = config or LocalizeConfig()
-    return Localizer(read_map(map_path, load_index=config.retrieval == "index"), config, camera)
+    data = read_map(map_path, load_index=config.retrieval == "index")
+    if config.retrieval == "index" and data.index_blob is not None:
+        from reloc.errors import MapError
+        from reloc.index import INDEX_KINDS
+
+        if data.index_kind not in INDEX_KINDS:
+            raise MapError(f"the map's retrieval index is of unknown kind {data.index_kind!r} "
+                           f"(known: {', '.join(INDEX_KINDS)})", where=map_path,
+                           hint="query with --retrieval exact, or rebuild the map")
+    return Localizer(data, config, camera)
 

@@ -33,11 +33,19 @@ Root attributes
 Files are written atomically: into ``.<name>.partial-<pid>`` in the target's
 folder, flushed, then renamed over the target. Readers open read-only without
 HDF5 file locking, so any number of queries can share one map.
+
+Integrity seal: the file starts with a 512-byte HDF5 *user block* (HDF5 and
+h5py skip it) holding ``RELOC-MAP 1``, the SHA-256 and the size of the rest of
+the file. ``read_map`` checks both before HDF5 sees the file, so a truncated or
+damaged map is reported as such -- HDF5 itself can loop forever on some damaged
+files. Maps without the seal (HDF5 signature at byte 0) are read unchecked.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -154,11 +162,27 @@ class MapData:
 
     def validate(self) -> None:
         """Check that the arrays fit together; raises MapError."""
+        for table_name in ("frames", "heldout"):
+            t: FrameTable = getattr(self, table_name)
+            index = np.asarray(t.index)
+            if index.ndim != 1:
+                raise MapError(f"{table_name}/index is {index.shape}, expected one dimension",
+                               where=self.path)
+            m = len(index)
+            stamps = np.asarray(t.timestamp_s)
+            poses = np.asarray(t.t_world_cam)
+            if (stamps.shape != (m,) or len(t.rgb) != m or len(t.depth) != m
+                    or poses.shape != (m, 7)):
+                raise MapError(f"{table_name} columns differ in length", where=self.path)
+        if not np.isfinite(np.asarray(self.frames.t_world_cam, np.float64)).all():
+            raise MapError("a mapped frame has a non-finite pose", where=self.path,
+                           hint="the map is damaged; rebuild it")
         f = len(self.frames)
-        off = self.feature_offsets
-        if off.shape != (f + 1,) or (f + 1 and off[0] != 0) or np.any(np.diff(off) < 0):
+        off = np.asarray(self.feature_offsets)
+        if (off.shape != (f + 1,) or off.dtype.kind not in "iu" or off[0] != 0
+                or np.any(np.diff(off) < 0)):
             raise MapError("feature_offsets do not match the frames", where=self.path)
-        n = int(off[-1]) if len(off) else 0
+        n = int(off[-1])
         for name, dtype in _FEATURE_DTYPES.items():
             arr = getattr(self.features, name)
             width = _FEATURE_WIDTH[name]
@@ -167,12 +191,6 @@ class MapData:
                 raise MapError(
                     f"features/{name} is {arr.shape} {arr.dtype}, expected {shape} "
                     f"{np.dtype(dtype)}", where=self.path)
-        for table_name in ("frames", "heldout"):
-            t: FrameTable = getattr(self, table_name)
-            m = len(t.index)
-            if (t.timestamp_s.shape != (m,) or len(t.rgb) != m or len(t.depth) != m
-                    or t.t_world_cam.shape != (m, 7)):
-                raise MapError(f"{table_name} columns differ in length", where=self.path)
 
 
 # ------------------------------------------------------------------------------ write
@@ -214,19 +232,97 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+SEAL_MAGIC = b"RELOC-MAP 1\n"
+USERBLOCK_SIZE = 512
+_SEAL_LINE = re.compile(rb"^RELOC-MAP 1\nsha256 ([0-9a-f]{64})\nsize (\d{1,20})\n\x00*$")
+
+
+def _looks_like_hdf5(path: Path) -> bool:
+    """True for an empty file or one starting like a map we write (seal or HDF5)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(SEAL_MAGIC))
+    except OSError:
+        return False
+    return head == b"" or head.startswith(HDF5_SIGNATURE) or head == SEAL_MAGIC
+
+
+def _sha256_from(fh, offset: int) -> tuple[str, int]:
+    digest = hashlib.sha256()
+    fh.seek(offset)
+    n = 0
+    while True:
+        chunk = fh.read(1 << 20)
+        if not chunk:
+            return digest.hexdigest(), n
+        digest.update(chunk)
+        n += len(chunk)
+
+
+def _seal(path: Path) -> None:
+    """Write the integrity seal into the user block of a closed map file."""
+    with open(path, "r+b") as fh:
+        digest, size = _sha256_from(fh, USERBLOCK_SIZE)
+        header = SEAL_MAGIC + f"sha256 {digest}\nsize {size}\n".encode()
+        fh.seek(0)
+        fh.write(header.ljust(USERBLOCK_SIZE, b"\x00"))
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _check_seal(path: Path) -> None:
+    """Verify the seal of a map file (if it has one); raises MapError."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(USERBLOCK_SIZE)
+            if head.startswith(HDF5_SIGNATURE):
+                return  # written before the seal existed: nothing to check
+            if not head.startswith(SEAL_MAGIC):
+                fh.seek(USERBLOCK_SIZE)
+                if fh.read(len(HDF5_SIGNATURE)) != HDF5_SIGNATURE:
+                    return  # not a map of ours at all; HDF5 will say so
+            m = _SEAL_LINE.match(head)
+            if m is None:
+                raise MapError("damaged map header", where=path,
+                               hint="the file is damaged; rebuild it with reloc build-map")
+            digest, size = _sha256_from(fh, USERBLOCK_SIZE)
+    except OSError as exc:
+        raise MapError(f"cannot read map: {exc.strerror or exc}", where=path) from None
+    expected = int(m.group(2))
+    if size != expected:
+        raise MapError(f"truncated map file ({size + USERBLOCK_SIZE} of "
+                       f"{expected + USERBLOCK_SIZE} bytes)" if size < expected else
+                       f"map file has {size - expected} unexpected extra bytes", where=path,
+                       hint="the file is incomplete or damaged; rebuild it with reloc build-map")
+    if digest != m.group(1).decode():
+        raise MapError("map file is damaged (checksum mismatch)", where=path,
+                       hint="rebuild it with reloc build-map")
+
+
 def check_target(target: str | Path, overwrite: bool) -> Path:
-    """Fail early if a map may not be written to ``target``."""
+    """Fail early if a map may not be written to ``target``; then remove partial
+    files left at ``target`` by builds that were killed."""
     target = Path(target)
-    if target.exists() and not overwrite:
-        raise MapError("map already exists", where=target,
-                       hint="pass --overwrite to replace it")
     if target.is_dir():
-        raise MapError("is a folder, expected a map file path", where=target)
+        raise MapError("is a folder, expected a map file path", where=target,
+                       hint="give a file name, e.g. -o map.h5")
+    if target.exists() or target.is_symlink():
+        if not overwrite:
+            raise MapError("map already exists", where=target,
+                           hint="pass --overwrite to replace it")
+        if not target.is_file() or not _looks_like_hdf5(target):
+            raise MapError("exists and is not a map file; refusing to replace it", where=target,
+                           hint="choose another output path or remove the file yourself")
     parent = target.parent if str(target.parent) else Path(".")
+    if not parent.exists():
+        raise MapError("output folder does not exist", where=parent,
+                       hint="create it first")
     if not parent.is_dir():
-        raise MapError("output folder does not exist", where=parent)
-    if not os.access(parent, os.W_OK):
+        raise MapError("output folder is not a folder", where=parent)
+    if not os.access(parent, os.W_OK | os.X_OK):
         raise MapError("output folder is not writable", where=parent)
+    remove_stale_partials(target)
     return target
 
 
@@ -245,7 +341,7 @@ def write_map(target: str | Path, data: MapData, overwrite: bool = False) -> Pat
     remove_stale_partials(target)
     tmp = partial_path(target)
     try:
-        with h5py.File(tmp, "w", libver="latest") as h5:
+        with h5py.File(tmp, "w", libver="latest", userblock_size=USERBLOCK_SIZE) as h5:
             a = h5.attrs
             a["format_version"] = FORMAT_VERSION
             a["reloc_version"] = __version__
@@ -277,8 +373,7 @@ def write_map(target: str | Path, data: MapData, overwrite: bool = False) -> Pat
                 idx.attrs["kind"] = data.index_kind
                 idx.attrs["params"] = json.dumps(data.index_params)
             h5.flush()
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
+        _seal(tmp)  # also fsyncs
         os.replace(tmp, target)
     except BaseException as exc:
         with contextlib.suppress(OSError):
@@ -334,6 +429,26 @@ def _json_attr(h5: h5py.File, name: str, path: Path) -> Any:
         raise MapError(f"root attribute {name!r} is not valid JSON: {exc}", where=path) from None
 
 
+def _orb_config(d: Any, path: Path) -> OrbConfig:
+    """``OrbConfig`` from the map's JSON, checking types (cv2 would fail much later)."""
+    if not isinstance(d, dict):
+        raise MapError("root attribute 'orb_config' is not a JSON object", where=path)
+    for f in dataclasses.fields(OrbConfig):
+        if f.name not in d:
+            continue
+        value, default = d[f.name], f.default
+        ok = (isinstance(value, str) if isinstance(default, str)
+              else isinstance(value, int) and not isinstance(value, bool)
+              if isinstance(default, int)
+              else isinstance(value, (int, float)) and not isinstance(value, bool))
+        if not ok:
+            raise MapError(f"orb_config.{f.name} has the wrong type: {value!r}", where=path)
+    try:
+        return OrbConfig.from_dict(d)
+    except (TypeError, ValueError) as exc:
+        raise MapError(f"bad ORB settings: {exc}", where=path) from None
+
+
 def read_map(path: str | Path, load_index: bool = True) -> MapData:
     """Read a whole map into memory; raises MapError for anything wrong with it."""
     path = Path(path)
@@ -342,14 +457,26 @@ def read_map(path: str | Path, load_index: bool = True) -> MapData:
     if path.is_dir():
         raise MapError("is a folder, expected a map file", where=path)
     try:
-        h5 = h5py.File(path, "r", locking=False)
+        with open(path, "rb") as fh:
+            head = fh.read(len(SEAL_MAGIC))
     except OSError as exc:
-        if path.stat().st_size == 0:
-            raise MapError("empty file (0 bytes), not a map", where=path) from None
-        raise MapError("not an HDF5 map file (or truncated)", where=path,
-                       hint="build one with reloc build-map") from exc
+        raise MapError(f"cannot read map: {exc.strerror or exc}", where=path) from None
+    if not head:
+        raise MapError("empty file (0 bytes), not a map", where=path,
+                       hint="build one with reloc build-map")
+    _check_seal(path)
+    try:
+        h5 = h5py.File(path, "r", locking=False)
+    except (OSError, ValueError) as exc:
+        what = ("truncated or damaged HDF5 file"
+                if head == SEAL_MAGIC or head.startswith(HDF5_SIGNATURE)
+                else "not an HDF5 map file")
+        raise MapError(what, where=path, hint="build one with reloc build-map") from exc
     try:
         with h5:
+            if "format_version" not in h5.attrs:
+                raise MapError("not a reloc map (no format_version attribute)", where=path,
+                               hint="build one with reloc build-map")
             version = _attr(h5, "format_version", path)
             if not isinstance(version, int) or version not in SUPPORTED_VERSIONS:
                 newer = isinstance(version, int) and version > FORMAT_VERSION
@@ -360,10 +487,13 @@ def read_map(path: str | Path, load_index: bool = True) -> MapData:
                     hint="upgrade reloc" if newer else "rebuild the map with reloc build-map",
                 )
             try:
-                camera = Camera.from_dict(_json_attr(h5, "camera", path))
-                orb = OrbConfig.from_dict(_json_attr(h5, "orb_config", path))
+                cam_dict = _json_attr(h5, "camera", path)
+                if not isinstance(cam_dict, dict):
+                    raise TypeError("not a JSON object")
+                camera = Camera.from_dict(cam_dict)
             except (CameraError, TypeError, ValueError) as exc:
-                raise MapError(f"bad camera or ORB settings: {exc}", where=path) from None
+                raise MapError(f"bad camera settings: {exc}", where=path) from None
+            orb = _orb_config(_json_attr(h5, "orb_config", path), path)
             frames = _read_table(h5, "frames", path)
             offsets = np.asarray(_dataset(h5, "frames/feature_offsets", path), np.int64)
             feats = Features(**{
@@ -377,6 +507,8 @@ def read_map(path: str | Path, load_index: bool = True) -> MapData:
                 blob = _dataset(h5, "index/blob", path)
                 kind = str(h5["index"].attrs.get("kind", ""))
                 params = json.loads(h5["index"].attrs.get("params", "{}"))
+                if not isinstance(params, dict):
+                    raise MapError("index params are not a JSON object", where=path)
             data = MapData(
                 camera=camera, orb_config=orb, frames=frames, feature_offsets=offsets,
                 features=feats, heldout=heldout,
@@ -392,10 +524,17 @@ def read_map(path: str | Path, load_index: bool = True) -> MapData:
             )
     except MapError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as exc:
-        raise MapError(f"cannot read map: {exc}", where=path,
+    except (OSError, KeyError, ValueError, TypeError, AttributeError, IndexError,
+            RuntimeError) as exc:
+        raise MapError(f"cannot read map: {' '.join(str(exc).split())}", where=path,
                        hint="the file may be truncated or damaged; rebuild it") from None
-    data.validate()
+    try:
+        data.validate()
+    except MapError:
+        raise
+    except (TypeError, ValueError, IndexError) as exc:
+        raise MapError(f"map arrays do not fit together: {exc}", where=path,
+                       hint="the file may be damaged; rebuild it") from None
     if data.n_frames == 0:
         raise MapError("map has no frames", where=path,
                        hint="rebuild it from a sequence with depth and ground truth")

@@ -25,6 +25,7 @@ from __future__ import annotations
 import io
 import logging
 import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +38,7 @@ from reloc.errors import FormatError, SequenceError
 
 logger = logging.getLogger(__name__)
 
-PathOrHandle = Union[str, Path, TextIO]
+PathOrHandle = Union[str, Path, TextIO]  # noqa: UP007 - a runtime alias
 
 DEFAULT_MAX_DT_S = 0.02
 QUAT_NORM_TOL = 0.01  # |‖q‖ - 1| above this is an error, below it q is normalised
@@ -104,46 +105,66 @@ class Sequence:
 # --------------------------------------------------------------------------- parsing
 
 
-def _open_text(source: PathOrHandle) -> tuple[TextIO, str, bool]:
+_LINE_BREAK = re.compile(r"\r\n|\r|\n")
+_LINE_BREAK_B = re.compile(rb"\r\n|\r|\n")
+
+
+def _read_source(source: PathOrHandle) -> tuple[str | bytes, str]:
+    """The whole content of a path or an open handle (text or binary), and its name."""
     if isinstance(source, (str, Path)):
         path = Path(source)
         try:
-            return open(path, encoding="utf-8", errors="strict", newline=None), str(path), True
+            return path.read_bytes(), str(path)
         except FileNotFoundError:
             raise SequenceError("file not found", where=path) from None
         except IsADirectoryError:
             raise SequenceError("is a folder, expected a text file", where=path) from None
         except OSError as exc:
-            raise SequenceError(f"cannot read: {exc.strerror}", where=path) from None
+            raise SequenceError(f"cannot read: {exc.strerror or exc}", where=path) from None
     name = getattr(source, "name", None)
-    return source, str(name) if isinstance(name, str) else "<stream>", False
+    name = str(name) if isinstance(name, str) else "<stream>"
+    try:
+        content = source.read()
+    except UnicodeDecodeError:
+        raise FormatError("not UTF-8 text", where=name) from None
+    if not isinstance(content, (str, bytes)):
+        raise TypeError(f"expected a text or binary stream, got {type(content).__name__}")
+    return content, name
+
+
+def _lines(source: PathOrHandle) -> Iterator[tuple[str, int, str]]:
+    """(name, line number, text) of every line; line breaks LF, CRLF or CR; a UTF-8
+    byte-order mark is skipped; bytes that are not UTF-8 raise FormatError at their line."""
+    content, name = _read_source(source)
+    if isinstance(content, bytes):
+        raw_lines: list = _LINE_BREAK_B.split(content)
+    else:
+        raw_lines = _LINE_BREAK.split(content)
+    for lineno, raw in enumerate(raw_lines, start=1):
+        if isinstance(raw, bytes):
+            try:
+                raw = raw.decode("utf-8", errors="strict")
+            except UnicodeDecodeError as exc:
+                raise FormatError(f"not UTF-8 text (byte {raw[exc.start]:#04x} at column "
+                                  f"{exc.start + 1})", where=f"{name}:{lineno}",
+                                  hint="TUM list files are plain ASCII") from None
+        if lineno == 1 and raw.startswith("\ufeff"):
+            raw = raw[1:]
+        yield name, lineno, raw
 
 
 def _rows(source: PathOrHandle, n_cols: int, what: str) -> Iterator[tuple[str, int, list[str]]]:
-    handle, name, owned = _open_text(source)
-    try:
-        lineno = 0
-        while True:
-            try:
-                raw = handle.readline()
-            except UnicodeDecodeError:
-                raise FormatError(f"not UTF-8 text after line {lineno}", where=name) from None
-            if not raw:
-                break
-            lineno += 1
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            tokens = line.split()
-            if len(tokens) != n_cols:
-                raise FormatError(
-                    f"expected {n_cols} columns ({what}), found {len(tokens)}: {line[:80]!r}",
-                    where=f"{name}:{lineno}",
-                )
-            yield name, lineno, tokens
-    finally:
-        if owned:
-            handle.close()
+    for name, lineno, raw in _lines(source):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        tokens = line.split()
+        if len(tokens) != n_cols:
+            raise FormatError(
+                f"expected {n_cols} columns ({what}), found {len(tokens)}: {line[:80]!r}",
+                where=f"{name}:{lineno}",
+            )
+        yield name, lineno, tokens
 
 
 def _float(token: str, name: str, lineno: int, column: int, what: str) -> float:
@@ -170,8 +191,7 @@ def _check_increasing(stamps: list[float], lines: list[int], name: str) -> None:
             )
 
 
-def read_file_list(source: PathOrHandle) -> tuple[np.ndarray, list[str]]:
-    """Read ``rgb.txt`` / ``depth.txt``: returns timestamps_s (N,) float64 and file names."""
+def _read_file_list(source: PathOrHandle) -> tuple[np.ndarray, list[str], list[int]]:
     stamps: list[float] = []
     names: list[str] = []
     lines: list[int] = []
@@ -181,7 +201,13 @@ def read_file_list(source: PathOrHandle) -> tuple[np.ndarray, list[str]]:
         names.append(tokens[1])
         lines.append(lineno)
     _check_increasing(stamps, lines, name)
-    return np.asarray(stamps, dtype=np.float64), names
+    return np.asarray(stamps, dtype=np.float64), names, lines
+
+
+def read_file_list(source: PathOrHandle) -> tuple[np.ndarray, list[str]]:
+    """Read ``rgb.txt`` / ``depth.txt``: returns timestamps_s (N,) float64 and file names."""
+    stamps, names, _ = _read_file_list(source)
+    return stamps, names
 
 
 def read_trajectory(source: PathOrHandle) -> Trajectory:
@@ -224,13 +250,27 @@ def write_trajectory(
         for line in header.splitlines():
             buf.write(f"# {line}\n")
     buf.write("# timestamp tx ty tz qx qy qz qw\n")
-    for t, p, q in zip(ts, pos, quat):
+    for t, p, q in zip(ts, pos, quat, strict=True):
         buf.write(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} "
                   f"{q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}\n")
     if isinstance(target, (str, Path)):
         Path(target).write_text(buf.getvalue(), encoding="utf-8")
     else:
         target.write(buf.getvalue())
+
+
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except (OSError, ValueError):  # name too long, NUL byte, ...
+        return False
+
+
+def _exists(path: Path) -> bool:
+    try:
+        return path.exists()
+    except (OSError, ValueError):
+        return False
 
 
 # ------------------------------------------------------------------------ association
@@ -287,7 +327,7 @@ def interpolate_poses(
             traj.positions_xyz[b] - traj.positions_xyz[a]
         )
         rots = Rotation.from_quat(traj.quats_xyzw)
-        for k, (ia, ib, wk) in enumerate(zip(a, b, w)):
+        for k, (ia, ib, wk) in enumerate(zip(a, b, w, strict=True)):
             slerp = Slerp([0.0, 1.0], rots[[ia, ib]])
             quat = slerp([wk]).as_quat()[0]
             # keep the hemisphere of the earlier sample so signs stay continuous
@@ -308,32 +348,43 @@ def load_sequence(
     so that indices match rgb.txt; ``Sequence.dropped`` counts them by reason.
     """
     root = Path(root)
-    if not root.exists():
+    if not _exists(root):
         raise SequenceError("sequence folder not found", where=root)
     if not root.is_dir():
         raise SequenceError("not a folder", where=root, hint="pass a TUM RGB-D sequence folder")
+    try:
+        empty = not any(root.iterdir())
+    except OSError as exc:
+        raise SequenceError(f"cannot list folder: {exc.strerror or exc}", where=root) from None
+    if empty:
+        raise SequenceError("folder is empty", where=root,
+                            hint="a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt")
     for required in ("rgb.txt", "depth.txt", "groundtruth.txt"):
-        if not (root / required).is_file():
+        if (root / required).is_dir():
+            raise SequenceError("is a folder, expected a text file", where=root / required)
+        if not _is_file(root / required):
             raise SequenceError(
                 f"{required} is missing", where=root,
                 hint="a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt",
             )
     if not (max_dt_s > 0 and math.isfinite(max_dt_s)):
-        raise SequenceError(f"max_dt must be a positive number of seconds, got {max_dt_s}")
-    rgb_ts, rgb_names = read_file_list(root / "rgb.txt")
-    depth_ts, depth_names = read_file_list(root / "depth.txt")
+        raise ValueError(f"max_dt must be a positive number of seconds, got {max_dt_s}")
+    rgb_ts, rgb_names, rgb_lines = _read_file_list(root / "rgb.txt")
+    depth_ts, depth_names, depth_lines = _read_file_list(root / "depth.txt")
     gt = read_trajectory(root / "groundtruth.txt")
     if len(rgb_ts) == 0:
         raise SequenceError("rgb.txt lists no frames", where=root / "rgb.txt")
     if len(gt) == 0:
         raise SequenceError("groundtruth.txt has no poses", where=root / "groundtruth.txt")
     if check_files:
-        for list_name, names in (("rgb.txt", rgb_names), ("depth.txt", depth_names)):
-            for rel in names:
-                if not (root / rel).is_file():
+        for list_name, names, lines in (("rgb.txt", rgb_names, rgb_lines),
+                                        ("depth.txt", depth_names, depth_lines)):
+            for rel, lineno in zip(names, lines, strict=True):
+                if not _is_file(root / rel):
+                    what = "is not a file" if _exists(root / rel) else "is missing on disk"
                     raise SequenceError(
-                        f"{rel} is listed in {list_name} but missing on disk", where=root / rel
-                    )
+                        f"{rel} (listed here) {what}", where=f"{root / list_name}:{lineno}",
+                        hint="restore the file or remove its line")
     depth_idx = nearest_within(depth_ts, rgb_ts, max_dt_s)
     poses, valid = interpolate_poses(gt, rgb_ts, max_dt_s)
     if not valid.any():
@@ -343,7 +394,7 @@ def load_sequence(
             "or raise --max-dt",
         )
     frames = []
-    for i, (t, name) in enumerate(zip(rgb_ts, rgb_names)):
+    for i, (t, name) in enumerate(zip(rgb_ts, rgb_names, strict=True)):
         j = int(depth_idx[i])
         frames.append(Frame(
             index=i, timestamp_s=float(t), rgb=name,

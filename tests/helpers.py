@@ -1,0 +1,157 @@
+"""Helpers of the robustness tests: small sequence folders, broken files, CLI runs.
+
+A "mini sequence" is a few frames of a real TUM sequence *copied* (never linked:
+tests overwrite files in it) into a temporary folder, with rgb.txt, depth.txt and
+groundtruth.txt cut down to those frames.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner, Result
+from reloc.cli.main import cli
+
+
+@dataclass
+class MiniSequence:
+    root: Path
+    rgb: list[str]  # relative paths, in rgb.txt order
+    depth: list[str]
+
+    def path(self, rel: str) -> Path:
+        return self.root / rel
+
+
+def _data_rows(path: Path) -> list[str]:
+    return [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+def make_mini_sequence(src: Path, dst: Path, n_frames: int = 4, start: int = 10,
+                       stride: int = 1) -> MiniSequence:
+    """Copy ``n_frames`` colour frames (from data row ``start``, every ``stride``-th) of
+    ``src`` with their nearest depth frames and the ground truth around them to ``dst``."""
+    rgb_rows = _data_rows(src / "rgb.txt")[start:start + n_frames * stride:stride]
+    depth_all = _data_rows(src / "depth.txt")
+    depth_ts = np.array([float(r.split()[0]) for r in depth_all])
+    rgb_ts = [float(r.split()[0]) for r in rgb_rows]
+    depth_rows = [depth_all[int(np.argmin(np.abs(depth_ts - t)))] for t in rgb_ts]
+    gt_rows = [r for r in _data_rows(src / "groundtruth.txt")
+               if rgb_ts[0] - 0.2 <= float(r.split()[0]) <= rgb_ts[-1] + 0.2]
+    (dst / "rgb").mkdir(parents=True)
+    (dst / "depth").mkdir()
+    for row in rgb_rows + depth_rows:
+        rel = row.split()[1]
+        shutil.copyfile(src / rel, dst / rel)
+    (dst / "rgb.txt").write_text("# color images\n# timestamp filename\n"
+                                 + "\n".join(rgb_rows) + "\n")
+    (dst / "depth.txt").write_text("# depth maps\n# timestamp filename\n"
+                                   + "\n".join(depth_rows) + "\n")
+    (dst / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n"
+                                         + "\n".join(gt_rows) + "\n")
+    return MiniSequence(dst, [r.split()[1] for r in rgb_rows], [r.split()[1] for r in depth_rows])
+
+
+def write_png(path: Path, image: np.ndarray) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.is_symlink():
+        path.unlink()
+    ok, buf = cv2.imencode(".png", image)
+    assert ok
+    path.write_bytes(buf.tobytes())
+    return path
+
+
+def run_cli(*args: str, input: str | bytes | None = None) -> Result:
+    """Run ``reloc ARGS`` in-process; stdout and stderr kept apart."""
+    try:
+        runner = CliRunner(mix_stderr=False)  # click < 8.2
+    except TypeError:
+        runner = CliRunner()
+    return runner.invoke(cli, [str(a) for a in args], input=input, catch_exceptions=True,
+                         prog_name="reloc")
+
+
+def stderr_of(result: Result) -> str:
+    try:
+        return result.stderr
+    except ValueError:
+        return result.output
+
+
+def assert_error(result: Result, code: int, *fragments: str) -> str:
+    """The run failed with ``code``, printed no traceback, and its stderr holds every
+    fragment; for a RelocError (code 2, not a usage error) exactly one line."""
+    err = stderr_of(result)
+    out = result.stdout
+    assert result.exit_code == code, (result.exit_code, out, err, result.exception)
+    assert "Traceback" not in err and "Traceback" not in out, err
+    # a crash inside the runner (not through the error boundary) shows up as an exception
+    assert result.exception is None or isinstance(result.exception, SystemExit), \
+        repr(result.exception)
+    for frag in fragments:
+        assert frag in err, (frag, err)
+    return err
+
+
+def assert_one_line_error(result: Result, *fragments: str) -> str:
+    err = assert_error(result, 2, *fragments)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("reloc: error: "), err
+    return lines[0]
+
+
+def assert_usage_error(result: Result, *fragments: str) -> str:
+    err = assert_error(result, 2, *fragments)
+    assert "Usage:" in err, err
+    return err
+
+
+def fake_map_data(n_frames: int = 3, per_frame: int = 5, seed: int = 0):
+    """A small, valid ``MapData`` with random content (no real images behind it)."""
+    from reloc.camera import PRESETS
+    from reloc.features import OrbConfig
+    from reloc.mapdb import Features, FrameTable, MapData
+
+    rng = np.random.default_rng(seed)
+    n = n_frames * per_frame
+    feats = Features(
+        keypoints=rng.uniform(0, 600, (n, 6)).astype(np.float32),
+        keypoints_undist=rng.uniform(0, 600, (n, 2)).astype(np.float32),
+        descriptors=rng.integers(0, 256, (n, 32), dtype=np.uint8),
+        depth_m=rng.uniform(0.5, 4, n).astype(np.float32),
+        points_cam=rng.normal(size=(n, 3)).astype(np.float32),
+        points_world=rng.normal(size=(n, 3)).astype(np.float32),
+    )
+    frames = FrameTable(
+        index=np.arange(n_frames, dtype=np.int64),
+        timestamp_s=1305031102.0 + np.arange(n_frames) * 0.1,
+        rgb=[f"rgb/{i}.png" for i in range(n_frames)],
+        depth=[f"depth/{i}.png" for i in range(n_frames)],
+        t_world_cam=np.hstack([rng.normal(size=(n_frames, 3)),
+                               np.tile([0, 0, 0, 1.0], (n_frames, 1))]),
+    )
+    return MapData(camera=PRESETS["fr1"], orb_config=OrbConfig(n_features=500), frames=frames,
+                   feature_offsets=np.arange(0, n + 1, per_frame, dtype=np.int64),
+                   features=feats, sequence_dir="/data/seq", sequence_name="seq")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def faiss_single_thread():
+    """faiss' OpenMP threads spin: on a busy 2-core machine a 2-thread IVF search or build is
+    up to ~75x slower than a 1-thread one. These tests are about errors, not speed."""
+    try:
+        from reloc.index import get_num_threads, set_num_threads
+    except ImportError:
+        yield
+        return
+    before = get_num_threads()
+    set_num_threads(1)
+    yield
+    set_num_threads(before)
