@@ -189,6 +189,7 @@ class RelativePose:
     n_inliers: int
     H: np.ndarray | None = None
     normal: np.ndarray | None = None
+    degenerate: bool = False  # small baseline: rotation chosen without cheirality (E only)
 
     @property
     def rotation_deg(self) -> float:
@@ -267,9 +268,20 @@ def essential_pose(
     if E is None or mask is None or E.shape[0] < 3 or E.shape[1] != 3:
         return None
     E = E[:3]  # several solutions may be stacked; the first is the best scored
-    n_good, R, t, mask2 = cv2.recoverPose(E, nm, nq, np.eye(3), mask=mask.copy())
-    if n_good < 5:
-        return None
+    n_inliers = int(mask.sum())
+    n_good, R, t, _ = cv2.recoverPose(E, nm, nq, np.eye(3), mask=mask.copy())
+    degenerate = False
+    if n_good < max(5, n_inliers // 2):
+        # Cheirality is inconclusive: the baseline is too small against the scene depth
+        # (neighbouring views a centimetre apart) for triangulated points to tell the
+        # twisted-pair solutions apart. Keep the smaller of the two rotations of E (views
+        # that share features do not differ by ~180 degrees) and flag the result.
+        R1, R2, t = cv2.decomposeEssentialMat(E)
+        R = R1 if rotation_angle_deg(R1) <= rotation_angle_deg(R2) else R2
+        degenerate = True
+        if n_inliers < 8:
+            return None
     t = t.reshape(3)
     return RelativePose(R_q_m=R, translation_dir=t / max(np.linalg.norm(t), 1e-12),
-                        n_inliers=int(n_good))
+                        n_inliers=max(int(n_good), n_inliers if degenerate else 0),
+                        degenerate=degenerate)

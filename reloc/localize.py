@@ -136,6 +136,7 @@ class Localization:
             d: dict[str, Any] = {
                 "rotation_deg": angle, "axis": axis.tolist(), "quat_xyzw": rp.quat_xyzw.tolist(),
                 "translation_dir": rp.translation_dir.tolist(), "n_inliers": rp.n_inliers,
+                "degenerate": rp.degenerate,
             }
             if with_h and rp.H is not None:
                 d["H"] = rp.H.tolist()
