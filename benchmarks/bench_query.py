@@ -34,18 +34,19 @@ CACHE = Path(__file__).resolve().parent / ".cache"
 def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
     """Synthesize and build (once, cached in workdir) a map with ``frames`` mapped frames."""
     from reloc.build import build_map, default_jobs
+    from reloc.index import DEFAULT_INDEX
     from reloc.synth import synthesize_sequence
 
     n_total = frames + frames // (every - 1)
     seq = workdir / f"synth_{n_total}"
-    map_path = workdir / f"synth_{n_total}.h5"
+    map_path = workdir / f"synth_{n_total}-{DEFAULT_INDEX}.h5"
     if not (seq / "rgb.txt").is_file():
         t = time.perf_counter()
         synthesize_sequence(seq, n_frames=n_total, seed=0, overwrite=True)
         print(f"synthesized {n_total} frames in {time.perf_counter() - t:.0f} s")
     if not map_path.is_file():
         rep = build_map(seq, map_path, holdout_every=every, holdout_offset=every - 1,
-                        jobs=default_jobs())
+                        jobs=default_jobs(), index=DEFAULT_INDEX)
         print(f"built {rep.n_mapped}-frame map in {rep.seconds:.0f} s")
     return map_path
 

@@ -1,0 +1,690 @@
+"""Retrieval index over the map's ORB descriptors, and the per-frame vote.
+
+Every query descriptor is looked up once in an index over *all* map
+descriptors (256-bit ORB, Hamming distance); ``frame_votes`` then applies the
+ratio test per map frame among its k neighbours and counts, per frame, the
+query descriptors that pass. The caller keeps the top-K frames by votes and
+reuses the neighbours as 2D-3D matches.
+
+Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``)
+------------------------------------------------------
+``ivf`` (default)
+    ``faiss.IndexBinaryIVF``: the descriptors are split into ``nlist`` lists
+    around binary k-means centroids (k-majority: Hamming assignment, per-bit
+    majority vote), a query scans the ``nprobe`` lists with the nearest
+    centroids, exactly (full 256-bit Hamming) but only those. When
+    ``ntop`` > 0 the centroids themselves are found through a second, small
+    IVF (``ntop`` lists of centroids, ``nprobe_top`` of them scanned): a
+    two-level coarse quantizer, which keeps the centroid search cheap when
+    ``nlist`` is large. Both levels are trained hierarchically on a sample
+    (``points_per_centroid`` x ``nlist`` descriptors): ``ntop`` centroids
+    first, then each top cluster split into a share of the ``nlist``
+    centroids proportional to its size.
+
+    Parameters (all stored in ``params``): ``nlist`` (default: a power of two
+    near N/256, at most 65536), ``ntop`` (default 0 = flat coarse quantizer
+    when nlist <= 1024, else a power of two near sqrt(nlist)), ``nprobe``
+    (default 4; may be changed after loading: ``index.nprobe = 2``),
+    ``nprobe_top`` (default 8), ``points_per_centroid`` (32), ``niter`` (8),
+    ``seed`` (0), ``per_frame`` (default None = index every row; an int
+    indexes only the ``per_frame`` strongest keypoints of each frame by
+    response -- needs ``feature_offsets=`` and ``response=`` arrays; the
+    index then stores the original feature rows as its ids and returns
+    them). Memory: 40 bytes per indexed descriptor (32 code + 8 id) plus the
+    centroids.
+``exact``
+    ``faiss.IndexBinaryFlat``: exhaustive, exact k-NN; the baseline. Nothing
+    is stored in the map for it (``serialize`` returns an empty blob);
+    ``load_index`` rebuilds it from the map's descriptors (a copy, 32 bytes
+    per descriptor).
+
+Search results: ``(distances (M, k) int32, rows (M, k) int64)``, sorted by
+distance per query; ``rows`` index the map's feature rows; where fewer than k
+neighbours were found ``rows`` is -1 and the distance ``MISSING_DISTANCE``
+(257, more than any 256-bit Hamming distance).
+
+Measured (``python -m benchmarks.bench_retrieval``; AMD EPYC, 2 cores, AVX2,
+no AVX-512 popcount, faiss 1.16.1; the machine was shared with other jobs,
+so timings carry noise -- medians of >= 15 repeats; see the JSON for p95)
+----------------------------------------------------------------------------
+MEASURED_PLACEHOLDER
+
+Threads: faiss parallelises a search over the query descriptors with OpenMP;
+it uses all cores by default, and ``set_num_threads`` changes that (process
+wide). Run ``set_num_threads(1)`` in each worker when several queries run in
+parallel processes: OpenMP threads spin and time-slice badly on a busy core.
+
+faiss 1.16.1 pitfalls avoided here: ``IndexBinaryIVF.use_heap = False`` returns
+no neighbours at all, and ``per_invlist_search = True`` corrupts the heap
+(process abort) -- only the default heap search is used. Index objects that a
+faiss index refers to (the coarse quantizers) are kept alive by the Python
+wrapper; indexes read back from a blob own them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+from typing import Any
+
+import faiss
+import numpy as np
+
+from reloc.errors import MapError
+
+logger = logging.getLogger(__name__)
+
+INDEX_KINDS: tuple[str, ...] = ("ivf", "exact")
+DEFAULT_INDEX: str = "ivf"
+DEFAULT_K = 8  # neighbours per query descriptor the relocalizer asks for
+DESCRIPTOR_BYTES = 32
+DESCRIPTOR_BITS = 8 * DESCRIPTOR_BYTES
+MISSING_DISTANCE = DESCRIPTOR_BITS + 1
+
+_IVF_DEFAULTS: dict[str, Any] = {
+    "nlist": None,
+    "ntop": None,
+    "nprobe": 4,
+    "nprobe_top": 8,
+    "nprobe_add": 4,
+    "points_per_centroid": 32,
+    "niter": 8,
+    "seed": 0,
+    "per_frame": None,
+}
+_MAX_NLIST = 1 << 17
+_ADD_CHUNK = 1 << 20
+
+
+def set_num_threads(n: int | None = None) -> int:
+    """Set faiss' OpenMP thread count (process wide); None = all usable cores. Returns it."""
+    if n is None:
+        try:
+            n = len(os.sched_getaffinity(0))
+        except AttributeError:  # pragma: no cover - not Linux
+            n = os.cpu_count() or 1
+    n = max(1, int(n))
+    faiss.omp_set_num_threads(n)
+    return n
+
+
+def get_num_threads() -> int:
+    return int(faiss.omp_get_max_threads())
+
+
+@contextlib.contextmanager
+def _single_thread_if(small: bool):
+    """One OpenMP thread for small faiss calls: a parallel region costs more than it
+    saves there, and on a busy machine every region can wait a scheduler slice."""
+    if not small:
+        yield
+        return
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _check_kind(kind: str) -> str:
+    if kind not in INDEX_KINDS:
+        raise ValueError(f"unknown retrieval index kind {kind!r}; valid kinds: "
+                         f"{', '.join(INDEX_KINDS)}")
+    return kind
+
+
+def _as_descriptors(x: np.ndarray, what: str) -> np.ndarray:
+    x = np.asarray(x)
+    if x.ndim != 2 or x.shape[1] != DESCRIPTOR_BYTES or x.dtype != np.uint8:
+        raise ValueError(f"{what} must be an (N, {DESCRIPTOR_BYTES}) uint8 array, got "
+                         f"{x.shape} {x.dtype}")
+    return np.ascontiguousarray(x)
+
+
+def _pow2(x: float) -> int:
+    return 1 << max(0, round(math.log2(max(x, 1.0))))
+
+
+def auto_nlist(n: int) -> int:
+    """Default list count for n indexed descriptors: a power of two near n/256 (<= 2^17)."""
+    return int(min(_MAX_NLIST, _pow2(n / 256.0)))
+
+
+def auto_ntop(nlist: int) -> int:
+    """Default top-level list count: 0 (flat coarse quantizer) up to 1024 lists, else
+    2^ceil(log2(nlist) / 2) (64 for 4096 lists, 256 for 32768, 512 for 131072)."""
+    return 0 if nlist <= 1024 else 1 << math.ceil(math.log2(nlist) / 2)
+
+
+def strongest_per_frame(feature_offsets: np.ndarray, response: np.ndarray, n: int) -> np.ndarray:
+    """Rows of the ``n`` strongest keypoints (by response) of every frame, ascending."""
+    off = np.asarray(feature_offsets, np.int64)
+    resp = np.asarray(response, np.float64)
+    if off.ndim != 1 or len(off) < 1 or off[0] != 0 or np.any(np.diff(off) < 0):
+        raise ValueError("feature_offsets must be non-decreasing and start at 0")
+    if resp.shape != (int(off[-1]),):
+        raise ValueError(f"response must have {int(off[-1])} entries, got {resp.shape}")
+    if n < 1:
+        raise ValueError("per_frame must be >= 1")
+    counts = np.diff(off)
+    frame = np.repeat(np.arange(len(counts)), counts)
+    # sort by (frame, -response, row): rank within the frame is position - frame start
+    order = np.lexsort((np.arange(len(resp)), -resp, frame))
+    rank = np.arange(len(order)) - np.repeat(off[:-1], counts)
+    return np.sort(order[rank < n])
+
+
+def binary_kmeans(x: np.ndarray, k: int, niter: int = 8, seed: int = 0) -> np.ndarray:
+    """k binary centroids (k, 32) uint8 of x (n, 32): Hamming assignment, bitwise majority.
+
+    Starts from k distinct sample points; empty clusters are re-seeded with random
+    points. With n <= k the points themselves (padded with repeats) are returned.
+    """
+    x = _as_descriptors(x, "training descriptors")
+    n = len(x)
+    rng = np.random.default_rng(seed)
+    if n == 0:
+        return np.zeros((k, DESCRIPTOR_BYTES), np.uint8)
+    if n <= k:
+        pad = x[rng.integers(0, n, k - n)]
+        return np.ascontiguousarray(np.concatenate([x, pad]))
+    cent = x[rng.choice(n, k, replace=False)].copy()
+    bits = np.unpackbits(x, axis=1)
+    prev = None
+    small = n * k < 50_000_000
+    for _ in range(niter):
+        q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
+        q.add(cent)
+        with _single_thread_if(small):
+            _, a = q.search(x, 1)
+        a = a[:, 0]
+        if prev is not None and np.array_equal(a, prev):
+            break
+        prev = a
+        order = np.argsort(a, kind="stable")
+        counts = np.bincount(a, minlength=k)
+        nz = counts > 0
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[nz]
+        sums = np.add.reduceat(bits[order], starts, axis=0, dtype=np.int32)
+        cent[nz] = np.packbits(2 * sums > counts[nz, None], axis=1)
+        empty = np.flatnonzero(~nz)
+        if len(empty):
+            cent[empty] = x[rng.choice(n, len(empty), replace=False)]
+    return np.ascontiguousarray(cent)
+
+
+def _hier_kmeans(x: np.ndarray, ntop: int, nlist: int, niter: int,
+                 seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two-level binary k-means: ``ntop`` centroids, then ``nlist`` split proportionally."""
+    rng = np.random.default_rng(seed)
+    top_sample = x if len(x) <= 64 * ntop else x[rng.choice(len(x), 64 * ntop, replace=False)]
+    top = binary_kmeans(top_sample, ntop, niter, seed)
+    q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
+    q.add(top)
+    _, a = q.search(x, 1)
+    a = a[:, 0]
+    counts = np.bincount(a, minlength=ntop)
+    share = counts / max(1, counts.sum()) * nlist
+    alloc = np.floor(share).astype(np.int64)
+    alloc[(alloc == 0) & (counts > 0)] = 1
+    diff = nlist - int(alloc.sum())
+    if diff > 0:  # largest remainders first
+        alloc[np.argsort(-(share - np.floor(share)), kind="stable")[:diff]] += 1
+    while diff < 0:  # take back from the biggest allocations
+        i = int(np.argmax(alloc))
+        take = min(-diff, int(alloc[i]) - 1)
+        alloc[i] -= take
+        diff += take
+    order = np.argsort(a, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    fine = []
+    for c in range(ntop):
+        if alloc[c] == 0:
+            continue
+        pts = x[order[bounds[c]:bounds[c + 1]]]
+        if len(pts) == 0:  # (only if nlist > number of non-empty clusters)
+            pts = top[c:c + 1]
+        fine.append(binary_kmeans(pts, int(alloc[c]), niter, seed + 1 + c))
+    return top, np.ascontiguousarray(np.concatenate(fine))
+
+
+class _TwoLevelAssigner:
+    """Nearest fine centroid among the fine centroids of the ``nprobe`` nearest top
+    centroids -- what the two-level quantizer's search with k=1 returns, computed with
+    flat scans per top list (about twice as fast as the IVF scan, which matters when
+    adding 10^8 descriptors)."""
+
+    def __init__(self, top_q: Any, fine: np.ndarray, fine_top: np.ndarray, ntop: int,
+                 nprobe: int):
+        self.top_q, self.nprobe = top_q, min(nprobe, ntop)
+        order = np.argsort(fine_top, kind="stable")
+        bounds = np.concatenate([[0], np.cumsum(np.bincount(fine_top, minlength=ntop))])
+        self.members = [order[bounds[t]:bounds[t + 1]] for t in range(ntop)]
+        self.codes = [np.ascontiguousarray(fine[m]) for m in self.members]
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        n = len(x)
+        _, tops = self.top_q.search(x, self.nprobe)
+        best_d = np.full(n, np.iinfo(np.int32).max, np.int64)
+        best = np.zeros(n, np.int64)
+        for j in range(self.nprobe):
+            t = tops[:, j]
+            order = np.argsort(t, kind="stable")
+            ts = t[order]
+            cuts = np.flatnonzero(np.diff(ts)) + 1
+            for sel in np.split(order, cuts):
+                c = int(t[sel[0]])
+                if c < 0 or len(self.members[c]) == 0:
+                    continue
+                d, i = faiss.knn_hamming(np.ascontiguousarray(x[sel]), self.codes[c], 1)
+                d, i = d[:, 0].astype(np.int64), self.members[c][i[:, 0]]
+                better = d < best_d[sel]
+                best_d[sel[better]] = d[better]
+                best[sel[better]] = i[better]
+        return best
+
+
+# --------------------------------------------------------------------------- indexes
+
+
+class DescriptorIndex:
+    """A k-NN index over the map's descriptor rows (Hamming distance)."""
+
+    kind: str = ""
+    params: dict[str, Any]
+
+    def __init__(self, index: Any, params: dict[str, Any], keep: tuple = ()):
+        self._index = index
+        self._keep = keep  # faiss objects the index points to without owning them
+        self.params = params
+
+    @property
+    def ntotal(self) -> int:
+        """Number of indexed descriptors."""
+        return int(self._index.ntotal)
+
+    @property
+    def nbytes(self) -> int:
+        """Approximate memory held by the index."""
+        raise NotImplementedError
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """queries (M, 32) uint8 -> distances (M, k) int32, rows (M, k) int64.
+
+        Sorted by distance per query; rows are map feature rows, -1 (with
+        distance ``MISSING_DISTANCE``) where fewer than k neighbours were found.
+        """
+        q = _as_descriptors(queries, "queries")
+        k = int(k)
+        if k < 1:
+            raise ValueError("k must be >= 1")
+        m = len(q)
+        if m == 0 or self.ntotal == 0:
+            return (np.full((m, k), MISSING_DISTANCE, np.int32), np.full((m, k), -1, np.int64))
+        dist, rows = self._index.search(q, k)
+        dist = np.asarray(dist, np.int32)
+        rows = np.asarray(rows, np.int64)
+        missing = rows < 0
+        if missing.any():
+            dist[missing] = MISSING_DISTANCE
+        return dist, rows
+
+    def serialize(self) -> np.ndarray:
+        """The index as a 1-D uint8 blob for ``load_index``."""
+        return np.asarray(faiss.serialize_index_binary(self._index), np.uint8)
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} kind={self.kind} ntotal={self.ntotal} params={self.params}>"
+
+
+class ExactIndex(DescriptorIndex):
+    """Exhaustive exact k-NN over the descriptor array itself (no copy).
+
+    Same search as ``faiss.IndexBinaryFlat`` (``faiss.knn_hamming``, heap variant),
+    but it reads the map's array in place instead of holding a second copy.
+    """
+
+    kind = "exact"
+
+    def __init__(self, descriptors: np.ndarray):
+        super().__init__(None, {"n_rows": len(descriptors)})
+        self._desc = descriptors
+
+    @classmethod
+    def build(cls, descriptors: np.ndarray) -> ExactIndex:
+        return cls(descriptors)
+
+    @property
+    def ntotal(self) -> int:
+        return len(self._desc)
+
+    @property
+    def nbytes(self) -> int:
+        return 0  # the map's own descriptor array
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        q = _as_descriptors(queries, "queries")
+        k = int(k)
+        if k < 1:
+            raise ValueError("k must be >= 1")
+        if len(q) == 0 or self.ntotal == 0:
+            return (np.full((len(q), k), MISSING_DISTANCE, np.int32),
+                    np.full((len(q), k), -1, np.int64))
+        dist, rows = faiss.knn_hamming(q, self._desc, k)
+        missing = rows < 0
+        if missing.any():
+            dist[missing] = MISSING_DISTANCE
+        return dist, rows
+
+    def serialize(self) -> np.ndarray:
+        """Empty: the map's descriptors are the index; ``load_index`` rebuilds it."""
+        return np.zeros(0, np.uint8)
+
+
+class IVFIndex(DescriptorIndex):
+    """Inverted lists around binary k-means centroids (``faiss.IndexBinaryIVF``)."""
+
+    kind = "ivf"
+
+    def _inner(self) -> Any:
+        if not self.params.get("ntop"):
+            return None
+        return faiss.downcast_IndexBinary(self._index.quantizer)
+
+    @property
+    def nprobe(self) -> int:
+        return int(self._index.nprobe)
+
+    @nprobe.setter
+    def nprobe(self, value: int) -> None:
+        value = int(value)
+        if value < 1:
+            raise ValueError("nprobe must be >= 1")
+        self._index.nprobe = value
+
+    @property
+    def nprobe_top(self) -> int:
+        inner = self._inner()
+        return 0 if inner is None else int(inner.nprobe)
+
+    @nprobe_top.setter
+    def nprobe_top(self, value: int) -> None:
+        value = int(value)
+        if value < 1:
+            raise ValueError("nprobe_top must be >= 1")
+        inner = self._inner()
+        if inner is not None:
+            inner.nprobe = value
+
+    @property
+    def nbytes(self) -> int:
+        p = self.params
+        centroids = (int(p["nlist"]) + int(p.get("ntop") or 0)) * (DESCRIPTOR_BYTES + 8)
+        return self.ntotal * (DESCRIPTOR_BYTES + 8) + centroids
+
+    @classmethod
+    def build(cls, descriptors: np.ndarray, rows: np.ndarray | None,
+              params: dict[str, Any]) -> IVFIndex:
+        n_rows = len(descriptors)
+        x = descriptors if rows is None else np.ascontiguousarray(descriptors[rows])
+        n = len(x)
+        seed = int(params["seed"])
+        nlist = int(params["nlist"] or auto_nlist(n))
+        nlist = max(1, min(nlist, max(1, n)))
+        ntop = params["ntop"]
+        ntop = auto_ntop(nlist) if ntop is None else int(ntop)
+        if ntop < 0:
+            raise ValueError("ntop must be >= 0")
+        if ntop >= nlist:
+            ntop = 0
+        nprobe, nprobe_top = int(params["nprobe"]), int(params["nprobe_top"])
+        nprobe_add = int(params["nprobe_add"])
+        ppc, niter = int(params["points_per_centroid"]), int(params["niter"])
+        if min(nprobe, nprobe_top, nprobe_add, ppc, niter) < 1:
+            raise ValueError("nprobe, nprobe_top, nprobe_add, points_per_centroid and niter "
+                             "must be >= 1")
+        rng = np.random.default_rng(seed)
+        n_train = min(n, ppc * nlist)
+        sample = x if n_train == n else x[np.sort(rng.choice(n, n_train, replace=False))]
+        keep: tuple = ()
+        assign = None
+        if ntop:
+            top, fine = _hier_kmeans(sample, ntop, nlist, niter, seed)
+            top_q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
+            top_q.add(top)
+            _, fine_top = top_q.search(fine, 1)
+            fine_top = np.ascontiguousarray(fine_top[:, 0])
+            quantizer = faiss.IndexBinaryIVF(top_q, DESCRIPTOR_BITS, ntop)
+            quantizer.is_trained = True
+            quantizer.add_core(nlist, faiss.swig_ptr(fine), None, faiss.swig_ptr(fine_top))
+            quantizer.nprobe = nprobe_top
+            keep = (top_q, quantizer)
+            assign = _TwoLevelAssigner(top_q, fine, fine_top, ntop, nprobe_add)
+        else:
+            fine = binary_kmeans(sample, nlist, niter, seed)
+            quantizer = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
+            quantizer.add(fine)
+            keep = (quantizer,)
+        ivf = faiss.IndexBinaryIVF(quantizer, DESCRIPTOR_BITS, nlist)
+        ivf.is_trained = True
+        ivf.nprobe = nprobe
+        ids = None if rows is None else np.asarray(rows, np.int64)
+        for lo in range(0, n, _ADD_CHUNK):
+            chunk = x[lo:lo + _ADD_CHUNK]
+            cid = None if ids is None else np.ascontiguousarray(ids[lo:lo + _ADD_CHUNK])
+            if assign is None:
+                if cid is None:
+                    ivf.add(chunk)
+                else:
+                    ivf.add_with_ids(chunk, cid)
+            else:
+                lists = assign(chunk)
+                ivf.add_core(len(chunk), faiss.swig_ptr(chunk),
+                             None if cid is None else faiss.swig_ptr(cid),
+                             faiss.swig_ptr(lists))
+        out = {**params, "nlist": nlist, "ntop": ntop, "nprobe": nprobe,
+               "nprobe_top": nprobe_top, "nprobe_add": nprobe_add,
+               "points_per_centroid": ppc, "niter": niter,
+               "seed": seed, "n_rows": n_rows, "ntotal": n}
+        return cls(ivf, out, keep)
+
+
+def build_index(kind: str, descriptors: np.ndarray, *, rows: np.ndarray | None = None,
+                feature_offsets: np.ndarray | None = None, response: np.ndarray | None = None,
+                **params: Any) -> DescriptorIndex:
+    """Build a retrieval index of ``kind`` over ``descriptors`` (N, 32) uint8.
+
+    ivf params: see the module docstring. ``per_frame=n`` (ivf) indexes the n
+    strongest keypoints per frame and needs ``feature_offsets`` (F+1,) and
+    ``response`` (N,) (``keypoints[:, 5]``); ``rows=`` indexes an explicit subset
+    of rows instead. Search results are always original feature rows.
+    """
+    _check_kind(kind)
+    desc = _as_descriptors(descriptors, "descriptors")
+    if kind == "exact":
+        if params or rows is not None:
+            raise ValueError("the exact index takes no parameters and indexes every row")
+        return ExactIndex.build(desc)
+    unknown = set(params) - set(_IVF_DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown ivf parameter(s) {', '.join(sorted(unknown))}; valid: "
+                         f"{', '.join(_IVF_DEFAULTS)}")
+    p = {**_IVF_DEFAULTS, **params}
+    if p["per_frame"] is not None:
+        if rows is not None:
+            raise ValueError("give per_frame or rows, not both")
+        if feature_offsets is None or response is None:
+            raise ValueError("per_frame needs feature_offsets and response")
+        p["per_frame"] = int(p["per_frame"])
+        if int(np.asarray(feature_offsets)[-1]) != len(desc):
+            raise ValueError("feature_offsets do not match the descriptors")
+        rows = strongest_per_frame(feature_offsets, response, p["per_frame"])
+    elif rows is not None:
+        rows = np.asarray(rows, np.int64).ravel()
+        if len(rows) and (rows.min() < 0 or rows.max() >= len(desc)):
+            raise ValueError("rows must lie in [0, N)")
+        p["per_frame"] = None
+        p["subset"] = "rows"
+    return IVFIndex.build(desc, rows, p)
+
+
+def _damaged(detail: str) -> MapError:
+    return MapError(f"retrieval index in the map is damaged ({detail})",
+                    hint="rebuild the map with reloc build-map, or query with exact retrieval")
+
+
+def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any] | None,
+               descriptors: np.ndarray | None = None) -> DescriptorIndex:
+    """An index back from ``serialize()`` output and its ``params``.
+
+    ``exact`` is rebuilt from ``descriptors`` (the map's; the blob is ignored).
+    For ``ivf``, ``descriptors`` (optional) check that the index belongs to this
+    map. A blob that does not deserialize, or does not fit, raises ``MapError``;
+    an unknown kind ``ValueError``.
+    """
+    _check_kind(kind)
+    params = dict(params or {})
+    if descriptors is not None:
+        descriptors = _as_descriptors(descriptors, "descriptors")
+    if kind == "exact":
+        if descriptors is None:
+            raise ValueError("an exact index is rebuilt from the map's descriptors; pass them")
+        return ExactIndex.build(descriptors)
+    try:
+        arr = np.frombuffer(blob, np.uint8) if isinstance(blob, bytes | bytearray) else \
+            np.ascontiguousarray(np.asarray([] if blob is None else blob, np.uint8).ravel())
+    except (TypeError, ValueError) as exc:
+        raise _damaged(f"not a byte array: {exc}") from None
+    if arr.size == 0:
+        raise _damaged("empty blob")
+    try:
+        idx = faiss.deserialize_index_binary(arr)
+    except Exception as exc:  # faiss raises RuntimeError; absurd sizes may raise MemoryError
+        first = str(exc).strip().splitlines()
+        raise _damaged(f"cannot deserialize: {first[0] if first else type(exc).__name__}"
+                       ) from None
+    if not isinstance(idx, faiss.IndexBinaryIVF) or idx.d != DESCRIPTOR_BITS:
+        raise _damaged(f"holds a {type(idx).__name__} of {idx.d} bits, expected an "
+                       f"IndexBinaryIVF of {DESCRIPTOR_BITS} bits")
+    if "ntotal" in params and int(params["ntotal"]) != idx.ntotal:
+        raise _damaged(f"{idx.ntotal} descriptors indexed, params say {params['ntotal']}")
+    if descriptors is not None:
+        n_rows = int(params.get("n_rows", len(descriptors)))
+        full = params.get("per_frame") is None and "subset" not in params
+        if n_rows != len(descriptors) or (full and idx.ntotal != len(descriptors)) or \
+                idx.ntotal > len(descriptors):
+            raise MapError(f"retrieval index does not match the map ({idx.ntotal} indexed "
+                           f"descriptors, {len(descriptors)} in the map)",
+                           hint="rebuild the map with reloc build-map")
+    inner = faiss.downcast_IndexBinary(idx.quantizer)
+    ntop = int(inner.nlist) if isinstance(inner, faiss.IndexBinaryIVF) else 0
+    out = IVFIndex(idx, {**_IVF_DEFAULTS, **params, "nlist": int(idx.nlist), "ntop": ntop,
+                         "ntotal": int(idx.ntotal)})
+    out.nprobe = int(out.params.get("nprobe") or _IVF_DEFAULTS["nprobe"])
+    if ntop:
+        out.nprobe_top = int(out.params.get("nprobe_top") or _IVF_DEFAULTS["nprobe_top"])
+    return out
+
+
+# --------------------------------------------------------------------------- votes
+
+
+def frame_votes(dist: np.ndarray, rows: np.ndarray, feature_frame: np.ndarray, n_frames: int,
+                ratio: float = 0.8, max_distance: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame ratio test over k-NN lists and the votes it gives each map frame.
+
+    dist, rows: (M, k) from ``DescriptorIndex.search`` (sorted by distance per
+    row; rows -1 are ignored). feature_frame: (N,) map frame of every feature
+    row. For each query descriptor i the neighbours are grouped by map frame;
+    in each frame its best neighbour (distance d1) *passes* if
+    ``d1 <= max_distance`` and ``d1 < ratio * d2``, where d2 is
+
+    * the second-best neighbour of i in the same frame, when the k-list holds one;
+    * otherwise the largest distance in i's list (the k-th when the list is
+      full). With exact search that is a lower bound of the frame's true second
+      best (which is not among the k), so the test is then stricter than the
+      exact per-frame test -- never looser. With approximate search (ivf) the
+      list may have missed closer descriptors, so the rule only approximately
+      keeps that guarantee. A larger k brings the rule closer to the exact
+      per-frame ratio test.
+
+    A query descriptor votes at most once per frame but may vote for several
+    frames (the same 3D point is seen by many frames, which is why the ratio
+    test is per frame and not over the whole map).
+
+    Returns ``votes`` (n_frames,) int64 -- passing query descriptors per frame --
+    and ``matches`` (P, 3) int64 rows ``(frame, query_idx, map_row)`` sorted by
+    frame, then query_idx. The matches of frame f are
+    ``matches[np.searchsorted(matches[:, 0], f):np.searchsorted(matches[:, 0], f, 'right')]``
+    (see ``frame_matches``); ``top_frames`` ranks the frames.
+    """
+    dist = np.asarray(dist)
+    rows = np.asarray(rows)
+    if dist.shape != rows.shape or dist.ndim != 2:
+        raise ValueError(f"dist and rows must be (M, k) arrays of one shape, got {dist.shape} "
+                         f"and {rows.shape}")
+    feature_frame = np.asarray(feature_frame)
+    m, k = rows.shape
+    if m == 0 or k == 0:
+        return np.zeros(n_frames, np.int64), np.zeros((0, 3), np.int64)
+    valid = rows >= 0
+    if not valid.any():
+        return np.zeros(n_frames, np.int64), np.zeros((0, 3), np.int64)
+    if rows.max() >= len(feature_frame):
+        raise ValueError("rows point past feature_frame")
+    frame = feature_frame[rows].astype(np.int64)  # (rows -1 read the last entry: masked below)
+    if frame.max() >= n_frames or frame.min() < 0:
+        raise ValueError("feature_frame holds frames outside [0, n_frames)")
+    frame[~valid] = n_frames  # sorts last, never votes
+    # Sort each list by (frame, distance, position) with one packed int64 key;
+    # lists arrive sorted by distance, so a frame's best neighbour comes first.
+    sk = max(1, (k - 1).bit_length())
+    sd = 10
+    dcl = np.minimum(np.asarray(dist, np.int64), (1 << sd) - 1)
+    key = np.sort((frame << (sd + sk)) | (dcl << sk) | np.arange(k), axis=1)
+    sframe = key >> (sd + sk)
+    sdist = (key >> sk) & ((1 << sd) - 1)
+    nvalid = np.count_nonzero(valid, axis=1)
+    largest = dcl[np.arange(m), np.maximum(nvalid - 1, 0)]
+    same_next = sframe[:, 1:] == sframe[:, :-1]
+    d2 = np.empty((m, k), np.int64)
+    d2[:, -1] = largest
+    np.copyto(d2[:, :-1], np.where(same_next, sdist[:, 1:], largest[:, None]))
+    ok = (sdist <= max_distance) & (sdist < ratio * d2) & (sframe < n_frames)
+    ok[:, 1:] &= ~same_next  # only a frame's best neighbour may vote
+    flat = np.flatnonzero(ok)  # row-major: ascending query index
+    f = sframe.ravel()[flat]
+    sf = max(1, (m * k).bit_length())
+    if int(n_frames).bit_length() + sf <= 62:  # sort by (frame, query) via one key
+        key2 = np.sort((f << sf) | flat)
+        f, flat = key2 >> sf, key2 & ((1 << sf) - 1)
+    else:  # pragma: no cover - astronomically many frames x queries
+        order = np.argsort(f, kind="stable")
+        f, flat = f[order], flat[order]
+    qi = flat // k
+    pos = key.ravel()[flat] & ((1 << sk) - 1)
+    matches = np.empty((len(f), 3), np.int64)
+    matches[:, 0] = f
+    matches[:, 1] = qi
+    matches[:, 2] = rows.ravel()[qi * k + pos]
+    votes = np.bincount(f, minlength=n_frames).astype(np.int64)
+    return votes, matches
+
+
+def top_frames(votes: np.ndarray, top_k: int, min_votes: int = 1) -> np.ndarray:
+    """The ``top_k`` frames with most votes (ties: lower frame first), at least ``min_votes``."""
+    votes = np.asarray(votes)
+    order = np.lexsort((np.arange(len(votes)), -votes))[:max(0, int(top_k))]
+    return order[votes[order] >= min_votes]
+
+
+def frame_matches(matches: np.ndarray, frame: int) -> np.ndarray:
+    """(n, 2) ``(query_idx, map_row)`` of one frame from ``frame_votes``' matches."""
+    lo, hi = np.searchsorted(matches[:, 0], [frame, frame + 1])
+    return matches[lo:hi, 1:]

@@ -1,0 +1,291 @@
+"""Tests of reloc.index: exact and ivf k-NN, serialization, errors and the per-frame vote.
+
+Self-contained: synthetic random descriptors only (no map, no data folder).
+"""
+
+from __future__ import annotations
+
+import faiss
+import numpy as np
+import pytest
+
+from reloc.errors import MapError
+from reloc.index import (
+    DEFAULT_INDEX,
+    INDEX_KINDS,
+    MISSING_DISTANCE,
+    binary_kmeans,
+    build_index,
+    frame_matches,
+    frame_votes,
+    get_num_threads,
+    load_index,
+    set_num_threads,
+    strongest_per_frame,
+    top_frames,
+)
+
+POP = np.array([bin(i).count("1") for i in range(256)], np.int32)
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) Hamming distances between rows of two uint8 (., 32) arrays."""
+    return POP[np.bitwise_xor(a[:, None, :], b[None, :, :])].sum(axis=2)
+
+
+def flip_bits(x: np.ndarray, n_bits: int, rng: np.random.Generator) -> np.ndarray:
+    """Copy of x with n_bits distinct random bits flipped in every row."""
+    bits = np.unpackbits(x, axis=1)
+    cols = np.argsort(rng.random(bits.shape), axis=1)[:, :n_bits]
+    np.put_along_axis(bits, cols, 1 - np.take_along_axis(bits, cols, axis=1), axis=1)
+    return np.packbits(bits, axis=1)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One faiss thread: these searches are tiny, and spinning OpenMP threads on a busy
+    machine (tests run in parallel with other work) can stall a parallel region for
+    seconds."""
+    before = get_num_threads()
+    assert set_num_threads(1) == 1 == get_num_threads()
+    yield
+    set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def clustered():
+    """2000 random "points", each seen in 20 frames with <= 6 bit flips, 400 query copies."""
+    rng = np.random.default_rng(7)
+    n_points, n_frames = 2000, 20
+    points = rng.integers(0, 256, (n_points, 32), dtype=np.uint8)
+    frames = [flip_bits(points, int(rng.integers(1, 7)), rng) for _ in range(n_frames)]
+    desc = np.concatenate(frames)  # frame f holds rows f*n_points:(f+1)*n_points
+    offsets = np.arange(n_frames + 1, dtype=np.int64) * n_points
+    which = rng.choice(n_points, 400, replace=False)
+    queries = flip_bits(points[which], 10, rng)
+    return desc, offsets, queries
+
+
+def test_kinds():
+    assert DEFAULT_INDEX == INDEX_KINDS[0] == "ivf"
+    assert "exact" in INDEX_KINDS
+
+
+def test_exact_equals_brute_force():
+    rng = np.random.default_rng(0)
+    desc = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    queries = rng.integers(0, 256, (60, 32), dtype=np.uint8)
+    queries[:10] = desc[rng.choice(3000, 10)]  # some exact hits (distance 0)
+    k = 7
+    dist, rows = build_index("exact", desc).search(queries, k)
+    assert dist.dtype == np.int32 and rows.dtype == np.int64 and dist.shape == (60, k)
+    full = hamming(queries, desc)
+    expected = np.sort(full, axis=1)[:, :k]
+    np.testing.assert_array_equal(dist, expected)
+    # rows up to ties: each returned row has the returned distance, no row repeats
+    np.testing.assert_array_equal(np.take_along_axis(full, rows, 1), dist)
+    assert all(len(set(r)) == k for r in rows)
+    assert np.all(dist[:10, 0] == 0)
+
+
+def test_fewer_than_k_and_empty():
+    rng = np.random.default_rng(1)
+    desc = rng.integers(0, 256, (3, 32), dtype=np.uint8)
+    for kind in INDEX_KINDS:
+        idx = build_index(kind, desc)
+        dist, rows = idx.search(desc[:2], 5)
+        assert np.all(rows[:, 3:] == -1) and np.all(dist[:, 3:] == MISSING_DISTANCE)
+        assert np.all(rows[:, :3] >= 0) and np.all(dist[:, 0] == 0)
+        d0, r0 = idx.search(np.zeros((0, 32), np.uint8), 4)
+        assert d0.shape == r0.shape == (0, 4)
+    empty = build_index("exact", np.zeros((0, 32), np.uint8))
+    _, rows = empty.search(desc, 2)
+    assert np.all(rows == -1)
+
+
+def test_ivf_recall_on_clustered_data(clustered):
+    desc, _, queries = clustered
+    exact_d, _ = build_index("exact", desc).search(queries, 8)
+    idx = build_index(DEFAULT_INDEX, desc)
+    dist, rows = idx.search(queries, 8)
+    recall1 = np.mean(dist[:, 0] == exact_d[:, 0])
+    assert recall1 >= 0.95, recall1
+    # returned distances are true distances of the returned rows
+    np.testing.assert_array_equal(
+        POP[np.bitwise_xor(queries[:, None, :], desc[rows])].sum(axis=2), dist)
+    assert np.all(np.diff(dist, axis=1) >= 0)
+
+
+def test_two_level_quantizer_recall(clustered):
+    desc, _, queries = clustered
+    exact_d, _ = build_index("exact", desc).search(queries, 4)
+    idx = build_index("ivf", desc, nlist=256, ntop=16)
+    assert idx.params["ntop"] == 16 and idx.nprobe_top == 8
+    dist, _ = idx.search(queries, 4)
+    assert np.mean(dist[:, 0] == exact_d[:, 0]) >= 0.95
+
+
+@pytest.mark.parametrize("params", [{}, {"nlist": 256, "ntop": 16, "nprobe": 3}])
+def test_serialize_round_trip(clustered, params):
+    desc, _, queries = clustered
+    idx = build_index("ivf", desc, **params)
+    blob = idx.serialize()
+    assert blob.dtype == np.uint8 and blob.ndim == 1 and blob.size > desc.nbytes
+    back = load_index("ivf", blob, idx.params, descriptors=desc)
+    assert back.params["nprobe"] == idx.nprobe == back.nprobe
+    for a, b in zip(idx.search(queries, 6), back.search(queries, 6), strict=True):
+        np.testing.assert_array_equal(a, b)
+    back.nprobe = 1  # search-time setting, changeable after loading
+    assert back.nprobe == 1
+
+
+def test_exact_round_trip(clustered):
+    desc, _, queries = clustered
+    idx = build_index("exact", desc)
+    back = load_index("exact", idx.serialize(), idx.params, descriptors=desc)
+    for a, b in zip(idx.search(queries, 3), back.search(queries, 3), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError):
+        load_index("exact", idx.serialize(), idx.params)  # nothing to rebuild from
+
+
+def test_per_frame_subset_returns_original_rows(clustered):
+    desc, offsets, queries = clustered
+    rng = np.random.default_rng(3)
+    response = rng.random(len(desc)).astype(np.float32)
+    keep = strongest_per_frame(offsets, response, 500)
+    assert len(keep) == 20 * 500
+    for f in (0, 7, 19):
+        lo, hi = offsets[f], offsets[f + 1]
+        expect = lo + np.sort(np.argsort(-response[lo:hi])[:500])
+        np.testing.assert_array_equal(keep[(keep >= lo) & (keep < hi)], expect)
+    idx = build_index("ivf", desc, per_frame=500, feature_offsets=offsets, response=response)
+    assert idx.ntotal == 10000 and idx.params["per_frame"] == 500
+    dist, rows = idx.search(queries, 5)
+    assert np.isin(rows[rows >= 0], keep).all()
+    np.testing.assert_array_equal(
+        POP[np.bitwise_xor(queries[:, None, :], desc[rows])].sum(axis=2), dist)
+    back = load_index("ivf", idx.serialize(), idx.params, descriptors=desc)
+    np.testing.assert_array_equal(back.search(queries, 5)[1], rows)
+    with pytest.raises(ValueError):
+        build_index("ivf", desc, per_frame=10)  # needs offsets and responses
+
+
+def test_bad_kind_and_params():
+    desc = np.zeros((10, 32), np.uint8)
+    with pytest.raises(ValueError, match="ivf, exact"):
+        build_index("hnsw-nope", desc)
+    with pytest.raises(ValueError, match="valid kinds"):
+        load_index("bogus", np.zeros(4, np.uint8), {})
+    with pytest.raises(ValueError, match="unknown ivf parameter"):
+        build_index("ivf", desc, nprobes=3)
+    with pytest.raises(ValueError):
+        build_index("ivf", np.zeros((10, 16), np.uint8))
+    with pytest.raises(ValueError):
+        build_index("exact", desc).search(np.zeros((2, 32), np.float32), 1)
+
+
+def test_damaged_blob_raises_map_error(clustered):
+    desc, _, _ = clustered
+    idx = build_index("ivf", desc[:5000])
+    blob = idx.serialize()
+    rng = np.random.default_rng(5)
+    flat = faiss.IndexBinaryFlat(256)
+    flat.add(desc[:10])
+    wrong_type = np.asarray(faiss.serialize_index_binary(flat), np.uint8)
+    for bad in (rng.integers(0, 256, 4096, dtype=np.uint8), blob[: len(blob) // 2],
+                np.zeros(0, np.uint8), wrong_type, None):
+        with pytest.raises(MapError, match="retrieval index in the map is damaged"):
+            load_index("ivf", bad, idx.params)
+    with pytest.raises(MapError, match="does not match"):
+        load_index("ivf", blob, idx.params, descriptors=desc)  # another map's rows
+
+
+def test_binary_kmeans_separates_clusters():
+    rng = np.random.default_rng(2)
+    centres = rng.integers(0, 256, (4, 32), dtype=np.uint8)
+    x = np.concatenate([flip_bits(np.repeat(c[None], 50, 0), 5, rng) for c in centres])
+    cent = binary_kmeans(x, 4, seed=1)
+    # every true centre is recovered almost exactly by some centroid
+    assert hamming(centres, cent).min(axis=1).max() <= 3
+
+
+# ------------------------------------------------------------------------- frame_votes
+
+
+def _example():
+    # map rows 0..7 in frames            0  0  0  1  1  2  2  3
+    feature_frame = np.array([0, 0, 0, 1, 1, 2, 2, 3])
+    dist = np.array([
+        [10, 12, 20, 30],  # q0: f0 10 vs same-frame 20 -> pass; f1 12, no 2nd -> 30: pass;
+        #                        f2 30 vs 30 -> fail
+        [5, 6, 40, 70],  # q1: f1 5 vs same-frame 6 -> fail; f0 40 vs k-th 70 -> pass;
+        #                      f2 70 > max_distance
+        [40, 60, MISSING_DISTANCE, MISSING_DISTANCE],  # q2: f3 40 vs largest valid 60: pass;
+        #                                                f0 60 vs 60: fail
+        [65, 90, 100, 110],  # q3: f0 65 passes the ratio (65 < 88) but not max_distance 64
+    ])
+    rows = np.array([
+        [0, 3, 1, 5],
+        [3, 4, 0, 6],
+        [7, 1, -1, -1],
+        [2, 5, 6, 7],
+    ])
+    return dist, rows, feature_frame
+
+
+def test_frame_votes_hand_made_example():
+    dist, rows, ff = _example()
+    votes, matches = frame_votes(dist, rows, ff, n_frames=5)
+    np.testing.assert_array_equal(votes, [2, 1, 0, 1, 0])
+    np.testing.assert_array_equal(matches, [[0, 0, 0], [0, 1, 0], [1, 0, 3], [3, 2, 7]])
+    assert matches.dtype == np.int64
+    # a looser max_distance lets q3's frame-0 match through
+    votes, matches = frame_votes(dist, rows, ff, n_frames=5, max_distance=70)
+    np.testing.assert_array_equal(votes, [3, 1, 0, 1, 0])
+    np.testing.assert_array_equal(frame_matches(matches, 0), [[0, 0], [1, 0], [3, 2]])
+    # a looser ratio passes q1 in frame 1 (5 < 0.9 * 6) and q0 in frame 2 stays out (30 < 27?)
+    votes, _ = frame_votes(dist, rows, ff, n_frames=5, ratio=0.9)
+    np.testing.assert_array_equal(votes, [2, 2, 0, 1, 0])
+    np.testing.assert_array_equal(top_frames(votes, 2), [0, 1])
+    np.testing.assert_array_equal(top_frames(votes, 10), [0, 1, 3])  # zero votes dropped
+    assert len(frame_matches(matches, 4)) == 0
+
+
+def test_frame_votes_matches_a_reference_loop():
+    rng = np.random.default_rng(11)
+    m, k, n_rows, n_frames = 300, 12, 500, 40
+    ff = np.sort(rng.integers(0, n_frames, n_rows))
+    rows = np.array([rng.choice(n_rows, k, replace=False) for _ in range(m)])
+    dist = np.sort(rng.integers(0, 100, (m, k)), axis=1)
+    rows[:20, -3:] = -1
+    dist[:20, -3:] = MISSING_DISTANCE
+    votes, matches = frame_votes(dist, rows, ff, n_frames, ratio=0.8, max_distance=64)
+    expect = []
+    for i in range(m):
+        ok = rows[i] >= 0
+        largest = dist[i][ok][-1]
+        seen: dict[int, list[int]] = {}
+        for j in np.flatnonzero(ok):
+            seen.setdefault(int(ff[rows[i, j]]), []).append(j)
+        for f, js in seen.items():
+            d1 = dist[i, js[0]]
+            d2 = dist[i, js[1]] if len(js) > 1 else largest
+            if d1 <= 64 and d1 < 0.8 * d2:
+                expect.append((f, i, rows[i, js[0]]))
+    expect.sort()
+    np.testing.assert_array_equal(matches, np.array(expect, np.int64).reshape(-1, 3))
+    np.testing.assert_array_equal(votes, np.bincount([e[0] for e in expect],
+                                                     minlength=n_frames))
+
+
+def test_frame_votes_edge_cases():
+    ff = np.array([0, 1])
+    v, mt = frame_votes(np.zeros((0, 3), np.int32), np.zeros((0, 3), np.int64), ff, 2)
+    assert v.tolist() == [0, 0] and mt.shape == (0, 3)
+    v, mt = frame_votes(np.full((2, 2), MISSING_DISTANCE), np.full((2, 2), -1), ff, 2)
+    assert v.tolist() == [0, 0] and mt.shape == (0, 3)
+    with pytest.raises(ValueError):
+        frame_votes(np.zeros((1, 2)), np.zeros((1, 3), np.int64), ff, 2)
+    with pytest.raises(ValueError):
+        frame_votes(np.zeros((1, 1)), np.array([[5]]), ff, 2)
