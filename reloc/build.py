@@ -186,14 +186,14 @@ def build_map(
     max_dt_s: float = DEFAULT_MAX_DT_S,
     overwrite: bool = False,
     jobs: int = 1,
-    index: str = "none",
+    index: str | None = None,
     progress: Callable[[Iterable], Iterable] | None = None,
 ) -> BuildReport:
     """Build a map of ``sequence_dir`` and write it atomically to ``output``.
 
     holdout_every / holdout_offset: frames with ``index % every == offset`` are
-    held out (0 = none). index: retrieval index stored in the map ("none" or a
-    kind known to ``reloc.index``). progress: optional wrapper of the frame
+    held out (0 = none). index: retrieval index stored in the map (a kind of
+    ``reloc.index.INDEX_KINDS``, "none", or None for ``reloc.index.DEFAULT_INDEX``). progress: optional wrapper of the frame
     iterator (e.g. tqdm). Returns a ``BuildReport``.
     """
     t0 = time.perf_counter()
@@ -247,9 +247,12 @@ def build_map(
         build={"n_frames": len(seq.frames), "skipped": skipped, "dropped": seq.dropped,
                "jobs": jobs},
     )
-    if index and index != "none":
-        from reloc.index import build_index
+    if index is None:
+        from reloc.index import DEFAULT_INDEX as index
+    if index != "none":
+        from reloc.index import build_index, use_default_threads
 
+        use_default_threads()
         idx = build_index(index, features.descriptors)
         data.index_blob, data.index_kind, data.index_params = idx.serialize(), idx.kind, idx.params
     t_index = time.perf_counter()

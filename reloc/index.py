@@ -86,7 +86,7 @@ MISSING_DISTANCE = DESCRIPTOR_BITS + 1
 _IVF_DEFAULTS: dict[str, Any] = {
     "nlist": None,
     "ntop": None,
-    "nprobe": 4,
+    "nprobe": 3,
     "nprobe_top": 8,
     "nprobe_add": 4,
     "points_per_centroid": 32,
@@ -254,42 +254,6 @@ def _hier_kmeans(x: np.ndarray, ntop: int, nlist: int, niter: int,
     return top, np.ascontiguousarray(np.concatenate(fine))
 
 
-class _TwoLevelAssigner:
-    """Nearest fine centroid among the fine centroids of the ``nprobe`` nearest top
-    centroids -- what the two-level quantizer's search with k=1 returns, computed with
-    flat scans per top list (about twice as fast as the IVF scan, which matters when
-    adding 10^8 descriptors)."""
-
-    def __init__(self, top_q: Any, fine: np.ndarray, fine_top: np.ndarray, ntop: int,
-                 nprobe: int):
-        self.top_q, self.nprobe = top_q, min(nprobe, ntop)
-        order = np.argsort(fine_top, kind="stable")
-        bounds = np.concatenate([[0], np.cumsum(np.bincount(fine_top, minlength=ntop))])
-        self.members = [order[bounds[t]:bounds[t + 1]] for t in range(ntop)]
-        self.codes = [np.ascontiguousarray(fine[m]) for m in self.members]
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        n = len(x)
-        _, tops = self.top_q.search(x, self.nprobe)
-        best_d = np.full(n, np.iinfo(np.int32).max, np.int64)
-        best = np.zeros(n, np.int64)
-        for j in range(self.nprobe):
-            t = tops[:, j]
-            order = np.argsort(t, kind="stable")
-            ts = t[order]
-            cuts = np.flatnonzero(np.diff(ts)) + 1
-            for sel in np.split(order, cuts):
-                c = int(t[sel[0]])
-                if c < 0 or len(self.members[c]) == 0:
-                    continue
-                d, i = faiss.knn_hamming(np.ascontiguousarray(x[sel]), self.codes[c], 1)
-                d, i = d[:, 0].astype(np.int64), self.members[c][i[:, 0]]
-                better = d < best_d[sel]
-                best_d[sel[better]] = d[better]
-                best[sel[better]] = i[better]
-        return best
-
-
 # --------------------------------------------------------------------------- indexes
 
 
@@ -453,7 +417,6 @@ class IVFIndex(DescriptorIndex):
         n_train = min(n, ppc * nlist)
         sample = x if n_train == n else x[np.sort(rng.choice(n, n_train, replace=False))]
         keep: tuple = ()
-        assign = None
         if ntop:
             top, fine = _hier_kmeans(sample, ntop, nlist, niter, seed)
             top_q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
@@ -463,9 +426,8 @@ class IVFIndex(DescriptorIndex):
             quantizer = faiss.IndexBinaryIVF(top_q, DESCRIPTOR_BITS, ntop)
             quantizer.is_trained = True
             quantizer.add_core(nlist, faiss.swig_ptr(fine), None, faiss.swig_ptr(fine_top))
-            quantizer.nprobe = nprobe_top
+            quantizer.nprobe = nprobe_add  # assignment while adding; nprobe_top after
             keep = (top_q, quantizer)
-            assign = _TwoLevelAssigner(top_q, fine, fine_top, ntop, nprobe_add)
         else:
             fine = binary_kmeans(sample, nlist, niter, seed)
             quantizer = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
@@ -477,17 +439,12 @@ class IVFIndex(DescriptorIndex):
         ids = None if rows is None else np.asarray(rows, np.int64)
         for lo in range(0, n, _ADD_CHUNK):
             chunk = x[lo:lo + _ADD_CHUNK]
-            cid = None if ids is None else np.ascontiguousarray(ids[lo:lo + _ADD_CHUNK])
-            if assign is None:
-                if cid is None:
-                    ivf.add(chunk)
-                else:
-                    ivf.add_with_ids(chunk, cid)
+            if ids is None:
+                ivf.add(chunk)
             else:
-                lists = assign(chunk)
-                ivf.add_core(len(chunk), faiss.swig_ptr(chunk),
-                             None if cid is None else faiss.swig_ptr(cid),
-                             faiss.swig_ptr(lists))
+                ivf.add_with_ids(chunk, np.ascontiguousarray(ids[lo:lo + _ADD_CHUNK]))
+        if ntop:
+            quantizer.nprobe = nprobe_top
         out = {**params, "nlist": nlist, "ntop": ntop, "nprobe": nprobe,
                "nprobe_top": nprobe_top, "nprobe_add": nprobe_add,
                "points_per_centroid": ppc, "niter": niter,
@@ -688,3 +645,23 @@ def frame_matches(matches: np.ndarray, frame: int) -> np.ndarray:
     """(n, 2) ``(query_idx, map_row)`` of one frame from ``frame_votes``' matches."""
     lo, hi = np.searchsorted(matches[:, 0], [frame, frame + 1])
     return matches[lo:hi, 1:]
+
+
+FAISS_THREADS_ENV = "RELOC_FAISS_THREADS"
+
+
+def use_default_threads() -> int:
+    """Apply reloc's faiss thread policy (process wide) and return the thread count.
+
+    One OpenMP thread unless ``$RELOC_FAISS_THREADS`` says otherwise: on a 2-core
+    machine with any other load, OpenMP's spinning threads time-slice so badly that a
+    2-thread search of one query image was measured at 0.78 s against 0.01 s with one
+    thread, and index training at 11.8 s against 1.5 s. Called when a map's index is
+    built or loaded, never at import time.
+    """
+    value = os.environ.get(FAISS_THREADS_ENV, "1")
+    try:
+        n = int(value)
+    except ValueError:
+        n = 1
+    return set_num_threads(n if n > 0 else None)

@@ -80,8 +80,9 @@ class Retriever:
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._index = None
         if self.mode is RetrievalMode.INDEX:
-            from reloc.index import DEFAULT_INDEX, build_index, load_index
+            from reloc.index import DEFAULT_INDEX, build_index, load_index, use_default_threads
 
+            use_default_threads()
             if data.index_blob is not None and data.index_kind:
                 self._index = load_index(data.index_kind, data.index_blob, data.index_params,
                                          descriptors=data.features.descriptors)

@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from reloc.cli.main import cli
 from reloc.mapdb import read_map
 
-RETRIEVAL = "exact"
+RETRIEVAL = "index"
 
 
 def _query(args):
