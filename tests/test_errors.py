@@ -841,6 +841,8 @@ def test_unknown_retrieval_index_kind(mini, seq, out, tmp_path):
     s, m = mini
 
     def add_index(h5):
+        if "index" in h5:  # maps store the default index; replace it
+            del h5["index"]
         g = h5.create_group("index")
         g.create_dataset("blob", data=np.zeros(4, np.uint8))
         g.attrs["kind"] = "bogus"
