@@ -17,8 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import RESULTS_DIR, median, percentile, print_table, shared_data_dir, \
-    write_json
+from benchmarks.common import (
+    RESULTS_DIR,
+    median,
+    percentile,
+    print_table,
+    shared_data_dir,
+    write_json,
+)
 
 SEQUENCES = ("rgbd_dataset_freiburg1_xyz", "rgbd_dataset_freiburg3_teddy")
 

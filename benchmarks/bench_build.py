@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     times: dict[int, list[float]] = {1: [], args.jobs: []}
     frames = 0
     with tempfile.TemporaryDirectory() as tmp:
-        for r in range(args.repeats):
+        for _ in range(args.repeats):
             for jobs in (1, args.jobs):
                 rep = build_map(args.sequence, Path(tmp) / f"j{jobs}.h5", jobs=jobs,
                                 overwrite=True, index="none")

@@ -18,8 +18,6 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
-
 from benchmarks.common import (
     RESULTS_DIR,
     median,
@@ -60,7 +58,7 @@ def run_queries(localizer, data, rows: range) -> dict:
     total, stages, te, re = [], {k: [] for k in ("extract", "retrieve", "match", "verify",
                                                  "pose")}, [], []
     n_loc = 0
-    for i, img in zip(rows, images):
+    for i, img in zip(rows, images, strict=True):
         gt = data.heldout.t_world_cam[i]
         t = time.perf_counter()
         r = localizer.localize(QueryInput(img, gt_t_world_cam=gt))

@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frames", default="1000",
                     help="comma-separated synthetic map sizes in frames ('' = none)")
     ap.add_argument("--k", type=int, default=8, help="neighbours per query descriptor")
-    ap.add_argument("--nprobe", default="2,4", help="comma-separated ivf nprobe values")
+    ap.add_argument("--nprobe", default="2,3,4", help="comma-separated ivf nprobe values")
     ap.add_argument("--threads", default="1,2", help="comma-separated faiss thread counts")
     ap.add_argument("--per-frame", type=int, default=0,
                     help="index only the N strongest keypoints per frame (0 = all)")
@@ -355,8 +355,9 @@ def main(argv: list[str] | None = None) -> None:
         print_table(real, cols + ["votes_ms"])
         rows += real
     scale_cols = ["frames", "descriptors", "indexed", "threads", "nprobe", "recall@1",
-                  f"recall@{args.k}", "top5", "top5_source", "search_ms", "p95_ms", "cpu_ms",
-                  "exact_ms", "speedup", "build_s", "index_MB", "rss_build_MB"]
+                  f"recall@{args.k}", "top5", "top5_source", "votes_ratio", "search_ms",
+                  "p95_ms", "cpu_ms", "exact_ms", "speedup", "build_s", "index_MB",
+                  "rss_build_MB"]
     for nf in frames:
         print(f"\n## Synthetic map of {nf} frames", flush=True)
         sc = run_scale(data, queries, nf, args)
@@ -370,7 +371,8 @@ def main(argv: list[str] | None = None) -> None:
                      "flip_prob": args.flip_prob, "repeats": args.repeats,
                      "exact_budget": args.exact_budget, "exact_queries": args.exact_queries,
                      "seed": args.seed, "ratio": RATIO, "max_distance": MAX_DISTANCE,
-                     "frames": frames, "n_queries": len(queries)},
+                     "frames": frames, "n_queries": len(queries),
+                     "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "")},
         "load_average": {"start": load_start, "end": loadavg()},
         "results": rows,
     }

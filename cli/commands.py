@@ -7,9 +7,9 @@ import json
 from pathlib import Path
 
 import click
-from reloc.cli.main import FiniteFloatRange, cli, configure_logging, human_bytes, progress_bar
 
 from reloc.camera import PRESETS
+from reloc.cli.main import FiniteFloatRange, cli, configure_logging, human_bytes, progress_bar
 
 
 def verbosity_options(func):

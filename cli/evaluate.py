@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+
 from reloc.cli.commands import _quiet, verbosity_options
 from reloc.cli.main import FiniteFloatRange, cli, progress_bar
 

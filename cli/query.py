@@ -9,8 +9,8 @@ from pathlib import Path
 
 import click
 import numpy as np
-from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, FiniteFloatRange, cli
 
+from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, FiniteFloatRange, cli
 from reloc.errors import FormatError, ImageError, RelocError
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}

@@ -193,7 +193,8 @@ def build_map(
 
     holdout_every / holdout_offset: frames with ``index % every == offset`` are
     held out (0 = none). index: retrieval index stored in the map (a kind of
-    ``reloc.index.INDEX_KINDS``, "none", or None for ``reloc.index.DEFAULT_INDEX``). progress: optional wrapper of the frame
+    ``reloc.index.INDEX_KINDS``, "none", or None for ``reloc.index.DEFAULT_INDEX``).
+    progress: optional wrapper of the frame
     iterator (e.g. tqdm). Returns a ``BuildReport``.
     """
     t0 = time.perf_counter()

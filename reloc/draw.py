@@ -20,7 +20,8 @@ def draw_matches(localizer: Localizer, query_path: str | Path | None, result: Lo
     if query_path is None:
         raise ImageError("no query image to draw")
     query = read_color(query_path)
-    if result.best_frame is None or result.inlier_pairs is None or result.query_keypoints_px is None:
+    if (result.best_frame is None or result.inlier_pairs is None
+            or result.query_keypoints_px is None):
         canvas = query
     else:
         data = localizer.data
@@ -43,7 +44,8 @@ def draw_matches(localizer: Localizer, query_path: str | Path | None, result: Lo
             cv2.circle(canvas, p, 4, color, 1, cv2.LINE_AA)
             cv2.circle(canvas, m, 4, color, 1, cv2.LINE_AA)
             cv2.line(canvas, p, m, color, 1, cv2.LINE_AA)
-        label = f"query | best view {data.frames.rgb[result.best_frame]} ({result.n_inliers} inliers)"
+        label = (f"query | best view {data.frames.rgb[result.best_frame]} "
+                 f"({result.n_inliers} inliers)")
         cv2.putText(canvas, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1,
                     cv2.LINE_AA)
     out_path.parent.mkdir(parents=True, exist_ok=True)

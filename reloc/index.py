@@ -47,7 +47,17 @@ Measured (``python -m benchmarks.bench_retrieval``; AMD EPYC, 2 cores, AVX2,
 no AVX-512 popcount, faiss 1.16.1; the machine was shared with other jobs,
 so timings carry noise -- medians of >= 15 repeats; see the JSON for p95)
 ----------------------------------------------------------------------------
-MEASURED_PLACEHOLDER
+Retrieval only (one query image = 1000 descriptors, k = 8, 1 thread), map descriptors
+synthesized from perturbed real fr1 descriptors (see benchmarks/bench_retrieval.py):
+
+=========  ============  ========  =========  ==============  ========  ===========
+frames     descriptors   nprobe    recall@1   search median   index     build
+=========  ============  ========  =========  ==============  ========  ===========
+10,000     1.0e7         2 / 3     0.87/0.94  18 / 20 ms      383 MB    64 s
+100,000    1.0e8         2 / 3     0.87/0.93  23 / 27 ms      3.8 GB    2292 s
+=========  ============  ========  =========  ==============  ========  ===========
+
+Exact (IndexBinaryFlat) on the same queries: 29 s (10k) and 102 s (100k) per query.
 
 Threads: faiss parallelises a search over the query descriptors with OpenMP;
 it uses all cores by default, and ``set_num_threads`` changes that (process
@@ -96,6 +106,7 @@ _IVF_DEFAULTS: dict[str, Any] = {
 }
 _MAX_NLIST = 1 << 17
 _ADD_CHUNK = 1 << 20
+_QUERY_BATCH = 1 << 20
 
 
 def set_num_threads(n: int | None = None) -> int:
@@ -130,6 +141,20 @@ def _single_thread_if(small: bool):
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _flat(codes: np.ndarray) -> Any:
+    """IndexBinaryFlat over codes, searching all queries of a call in one batch.
+
+    faiss' default (32 queries per batch) opens two OpenMP parallel regions per 32
+    queries. Each region ends in a barrier, and on a busy machine a barrier waits
+    for a descheduled thread: measured on 2 busy cores, a 1000-descriptor query
+    took 800 ms instead of 14 ms, and assigning 10^6 descriptors minutes."""
+    q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
+    q.query_batch_size = _QUERY_BATCH
+    if len(codes):
+        q.add(codes)
+    return q
 
 
 def _check_kind(kind: str) -> str:
@@ -199,8 +224,7 @@ def binary_kmeans(x: np.ndarray, k: int, niter: int = 8, seed: int = 0) -> np.nd
     prev = None
     small = n * k < 50_000_000
     for _ in range(niter):
-        q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
-        q.add(cent)
+        q = _flat(cent)
         with _single_thread_if(small):
             _, a = q.search(x, 1)
         a = a[:, 0]
@@ -225,9 +249,7 @@ def _hier_kmeans(x: np.ndarray, ntop: int, nlist: int, niter: int,
     rng = np.random.default_rng(seed)
     top_sample = x if len(x) <= 64 * ntop else x[rng.choice(len(x), 64 * ntop, replace=False)]
     top = binary_kmeans(top_sample, ntop, niter, seed)
-    q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
-    q.add(top)
-    _, a = q.search(x, 1)
+    _, a = _flat(top).search(x, 1)
     a = a[:, 0]
     counts = np.bincount(a, minlength=ntop)
     share = counts / max(1, counts.sum()) * nlist
@@ -419,8 +441,7 @@ class IVFIndex(DescriptorIndex):
         keep: tuple = ()
         if ntop:
             top, fine = _hier_kmeans(sample, ntop, nlist, niter, seed)
-            top_q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
-            top_q.add(top)
+            top_q = _flat(top)
             _, fine_top = top_q.search(fine, 1)
             fine_top = np.ascontiguousarray(fine_top[:, 0])
             quantizer = faiss.IndexBinaryIVF(top_q, DESCRIPTOR_BITS, ntop)
@@ -430,8 +451,7 @@ class IVFIndex(DescriptorIndex):
             keep = (top_q, quantizer)
         else:
             fine = binary_kmeans(sample, nlist, niter, seed)
-            quantizer = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
-            quantizer.add(fine)
+            quantizer = top_q = _flat(fine)
             keep = (quantizer,)
         ivf = faiss.IndexBinaryIVF(quantizer, DESCRIPTOR_BITS, nlist)
         ivf.is_trained = True
@@ -541,6 +561,9 @@ def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any
                            hint="rebuild the map with reloc build-map")
     inner = faiss.downcast_IndexBinary(idx.quantizer)
     ntop = int(inner.nlist) if isinstance(inner, faiss.IndexBinaryIVF) else 0
+    flat = faiss.downcast_IndexBinary(inner.quantizer) if ntop else inner
+    if isinstance(flat, faiss.IndexBinaryFlat):  # not serialized: set it again
+        flat.query_batch_size = _QUERY_BATCH
     out = IVFIndex(idx, {**_IVF_DEFAULTS, **params, "nlist": int(idx.nlist), "ntop": ntop,
                          "ntotal": int(idx.ntotal)})
     out.nprobe = int(out.params.get("nprobe") or _IVF_DEFAULTS["nprobe"])
