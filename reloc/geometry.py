@@ -41,8 +41,16 @@ def quat_angle_deg(q1_xyzw: np.ndarray, q2_xyzw: np.ndarray) -> float:
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
-    """Rotation angle of a 3x3 rotation matrix, in [0, 180] degrees."""
-    return float(np.degrees(Rotation.from_matrix(np.asarray(R, dtype=np.float64)).magnitude()))
+    """Rotation angle of a 3x3 rotation matrix, in [0, 180] degrees.
+
+    atan2(|axis part|, cos part) stays accurate near 0 and 180 degrees (arccos of the
+    trace alone does not), and is ~30x cheaper than going through scipy.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    sin_part = 0.5 * np.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2
+                             + (R[1, 0] - R[0, 1]) ** 2)
+    cos_part = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    return float(np.degrees(np.arctan2(sin_part, cos_part)))
 
 
 def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
