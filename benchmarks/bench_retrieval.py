@@ -37,7 +37,10 @@ within ``--exact-budget`` Hamming distance evaluations per scale (default 3e10,
 measured too, also at the level of source frames, since the copies of one real
 frame are near-ties for the votes), else a random sample of query descriptors
 (recall only); the exact time per query is then the measured time scaled to 1000
-descriptors.
+descriptors. At scale exact search runs with max(``--threads``) threads, and the
+speedup column divides its time by the ivf time at the row's thread count. With
+``--per-frame`` the recall is still measured against exact search of the *whole*
+map, so it counts the neighbours that were left out of the index as misses.
 
 Results: a table per part on stdout and JSON (machine, versions, load average --
 the timings are only as good as the machine is idle -- settings, all numbers) at

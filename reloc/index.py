@@ -11,64 +11,112 @@ Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``)
 ``ivf`` (default)
     ``faiss.IndexBinaryIVF``: the descriptors are split into ``nlist`` lists
     around binary k-means centroids (k-majority: Hamming assignment, per-bit
-    majority vote), a query scans the ``nprobe`` lists with the nearest
-    centroids, exactly (full 256-bit Hamming) but only those. When
-    ``ntop`` > 0 the centroids themselves are found through a second, small
-    IVF (``ntop`` lists of centroids, ``nprobe_top`` of them scanned): a
-    two-level coarse quantizer, which keeps the centroid search cheap when
-    ``nlist`` is large. Both levels are trained hierarchically on a sample
-    (``points_per_centroid`` x ``nlist`` descriptors): ``ntop`` centroids
-    first, then each top cluster split into a share of the ``nlist``
-    centroids proportional to its size.
+    majority vote); a query scans the ``nprobe`` lists with the nearest
+    centroids exactly (full 256-bit Hamming), and only those. When ``ntop`` > 0
+    the nearest centroids are found through a second, small IVF (``ntop`` lists
+    of centroids, ``nprobe_top`` of them scanned): a two-level coarse quantizer
+    that keeps the centroid search cheap when ``nlist`` is large. Both levels
+    are trained hierarchically on a sample of ``points_per_centroid`` x
+    ``nlist`` descriptors: first ``ntop`` centroids, then each top cluster is
+    split into a share of the ``nlist`` centroids proportional to its size.
 
     Parameters (all stored in ``params``): ``nlist`` (default: a power of two
-    near N/256, at most 65536), ``ntop`` (default 0 = flat coarse quantizer
-    when nlist <= 1024, else a power of two near sqrt(nlist)), ``nprobe``
-    (default 4; may be changed after loading: ``index.nprobe = 2``),
-    ``nprobe_top`` (default 8), ``points_per_centroid`` (32), ``niter`` (8),
-    ``seed`` (0), ``per_frame`` (default None = index every row; an int
-    indexes only the ``per_frame`` strongest keypoints of each frame by
-    response -- needs ``feature_offsets=`` and ``response=`` arrays; the
-    index then stores the original feature rows as its ids and returns
-    them). Memory: 40 bytes per indexed descriptor (32 code + 8 id) plus the
-    centroids.
+    near N/256, at most 2^17), ``ntop`` (default: 0 = flat coarse quantizer up
+    to 1024 lists, else 2^ceil(log2(nlist)/2)), ``nprobe`` (default 3; can be
+    changed after loading with ``index.nprobe = 4``), ``nprobe_top`` (8),
+    ``nprobe_add`` (4: top lists searched when adding a descriptor; 1 or 2
+    builds faster but loses recall: recall@1 at nprobe 4 and 10^6 descriptors
+    was 0.87 / 0.93 / 0.94 for 1 / 2 / 4), ``points_per_centroid`` (32),
+    ``niter`` (8), ``seed`` (0), and ``per_frame`` (default None = index every
+    row). An int ``per_frame`` indexes only that many strongest keypoints (by
+    response) of each frame and needs the ``feature_offsets=`` and
+    ``response=`` arrays (``rows=`` gives any explicit subset); the index stores
+    the original feature rows as its ids and returns those. Memory: 40 bytes
+    per indexed descriptor (32 code + 8 id) plus the centroids; faiss' growing
+    lists need ~1.35x that while building.
 ``exact``
-    ``faiss.IndexBinaryFlat``: exhaustive, exact k-NN; the baseline. Nothing
-    is stored in the map for it (``serialize`` returns an empty blob);
-    ``load_index`` rebuilds it from the map's descriptors (a copy, 32 bytes
-    per descriptor).
+    Exhaustive exact k-NN (``faiss.knn_hamming``, the search of
+    ``faiss.IndexBinaryFlat``), run on the map's descriptor array in place,
+    without a copy; the baseline. Nothing is stored in the map for it
+    (``serialize`` returns an empty blob), and ``load_index`` wraps the map's
+    descriptors again.
 
-Search results: ``(distances (M, k) int32, rows (M, k) int64)``, sorted by
-distance per query; ``rows`` index the map's feature rows; where fewer than k
-neighbours were found ``rows`` is -1 and the distance ``MISSING_DISTANCE``
+Search results are ``(distances (M, k) int32, rows (M, k) int64)``, sorted by
+distance per query; ``rows`` index the map's feature rows. Where fewer than k
+neighbours were found, ``rows`` is -1 and the distance is ``MISSING_DISTANCE``
 (257, more than any 256-bit Hamming distance).
 
-Measured (``python -m benchmarks.bench_retrieval``; AMD EPYC, 2 cores, AVX2,
-no AVX-512 popcount, faiss 1.16.1; the machine was shared with other jobs,
-so timings carry noise -- medians of >= 15 repeats; see the JSON for p95)
-----------------------------------------------------------------------------
-Retrieval only (one query image = 1000 descriptors, k = 8, 1 thread), map descriptors
-synthesized from perturbed real fr1 descriptors (see benchmarks/bench_retrieval.py):
+Measured (``python -m benchmarks.bench_retrieval``)
+----------------------------------------------------
+Machine: AMD EPYC (2 cores, AVX2, no AVX-512 popcount), faiss 1.16.1, numpy 2.4.
+One query = the ~1000 ORB descriptors of a held-out fr1_xyz image, k = 8.
+Times are medians of 30 searches (p95 in the JSON, mostly within +20 %). Recall@1 is the fraction of
+query descriptors whose nearest distance equals the exact one; the votes columns
+compare the ``frame_votes`` result (ratio 0.8, max distance 64) with the one from
+exact search. Results are in benchmarks/results/retrieval.json (idle machine) and
+retrieval_scale.json (10k and 100k frames, OMP_WAIT_POLICY=PASSIVE, load ~1-3).
 
-=========  ============  ========  =========  ==============  ========  ===========
-frames     descriptors   nprobe    recall@1   search median   index     build
-=========  ============  ========  =========  ==============  ========  ===========
-10,000     1.0e7         2 / 3     0.87/0.94  18 / 20 ms      383 MB    64 s
-100,000    1.0e8         2 / 3     0.87/0.93  23 / 27 ms      3.8 GB    2292 s
-=========  ============  ========  =========  ==============  ========  ===========
+Real fr1_xyz map: 211 frames, 210,885 descriptors, 54 query images. Exact search
+takes 421 ms (1 thread) or 216 ms (2 threads); frame_votes takes 0.46 ms.
 
-Exact (IndexBinaryFlat) on the same queries: 29 s (10k) and 102 s (100k) per query.
+======  ========  ========  ==========  ==========  ==============  ============
+nprobe  recall@1  recall@8  top-5 same  top-1 same  votes in top 5  ms 1 / 2 thr
+======  ========  ========  ==========  ==========  ==============  ============
+2       0.883     0.834     0.970       0.907       0.96 x exact    5.4 / 2.8
+3       0.923     0.881     0.974       0.926       0.98 x exact    6.8 / 3.9
+4       0.944     0.908     0.981       0.981       0.99 x exact    7.7 / 4.0
+======  ========  ========  ==========  ==========  ==============  ============
 
-Threads: faiss parallelises a search over the query descriptors with OpenMP;
-it uses all cores by default, and ``set_num_threads`` changes that (process
-wide). Run ``set_num_threads(1)`` in each worker when several queries run in
-parallel processes: OpenMP threads spin and time-slice badly on a busy core.
+Scale: synthetic maps in which each frame is a real fr1 frame with every bit
+flipped with p = 0.05 (see the benchmark). Exact search uses 2 threads.
+
+=======  ===  ==========  =====  ======  =================  =================  =====
+frames   N    nlist/ntop  build  index   recall@1 np 2/3/4  ms 2 thr np 2/3/4  exact
+=======  ===  ==========  =====  ======  =================  =================  =====
+1,000    1e6  4096/64     1.9 s  38 MB   0.92/0.95/0.97     3.8/4.6/5.3        1.0 s
+10,000   1e7  32768/256   38 s   383 MB  0.87/0.94/0.96     6.2/7.5/8.4        10 s
+100,000  1e8  131072/512  451 s  3.8 GB  0.87/0.93/0.96     11.6/14.0/16.5     103 s
+=======  ===  ==========  =====  ======  =================  =================  =====
+
+With 1 thread, nprobe 3 takes 8.8, 13.5 and 26.3 ms. At 1000 frames the
+default (nprobe 3) is 224x faster than exact search with 2 threads. At 100k
+frames recall was measured on 300 sampled query descriptors. The process grew
+by 5.1 GB while building (the index plus faiss' list slack and the training
+sample), on top of the 3.2 GB of descriptors.
+
+``per_frame=300`` at 10k frames (retrieval_per_frame300.json) is not the
+default. The index is 3.3x smaller (115 MB) and builds in 14 s instead of 38 s,
+but a search is only ~25 % faster (5.6 vs 7.5 ms, nprobe 3, 2 threads), since
+the coarse quantizer costs the same. Only a third of the exact nearest
+neighbours are left in the index, and the votes in the top 5 frames fall to
+0.8x those of exact search over the whole map. Use it only when memory is the
+limit.
+
+Also measured on the real map, on a busy machine, and rejected: faiss
+``IndexBinaryHNSW`` (M 16, efSearch 16) reached recall@1 0.96 at ~8 ms. It
+needs 128 bytes of links per vector (~13 GB at 10^8) and took 4.6 s to build
+for 2x10^5. ``IndexBinaryMultiHash`` (16 x 16 bits) reached recall@1 0.97 at
+114 ms.
+
+Threads
+-------
+faiss parallelises a search over the query descriptors with OpenMP. By default
+it uses every core, and 2 threads roughly halve the time on an idle machine.
+``set_num_threads`` applies to the *calling* thread only (OpenMP keeps this
+setting per thread). On a busy machine OpenMP's spinning waits are disastrous:
+with 2 threads on 2 loaded cores, a 10^7 search took 48-800 ms instead of
+12 ms. Two things are therefore done when this module is imported. First,
+``OMP_WAIT_POLICY=PASSIVE`` is set, unless it is already set and provided faiss
+is not loaded yet; this costs ~0.25 ms per query when idle and gave 12-14 ms
+on the busy machine. Second, the flat quantizers search all queries of a call
+in one batch rather than faiss' 32 per batch, which keeps the number of
+barriers small.
 
 faiss 1.16.1 pitfalls avoided here: ``IndexBinaryIVF.use_heap = False`` returns
-no neighbours at all, and ``per_invlist_search = True`` corrupts the heap
-(process abort) -- only the default heap search is used. Index objects that a
-faiss index refers to (the coarse quantizers) are kept alive by the Python
-wrapper; indexes read back from a blob own them.
+no neighbours at all, and ``per_invlist_search = True`` corrupts the heap (the
+process aborts), so only the default heap search is used. The Python wrapper
+keeps alive the faiss objects that an index points to (its coarse
+quantizers); indexes read back from a blob own theirs.
 """
 
 from __future__ import annotations
@@ -79,10 +127,14 @@ import math
 import os
 from typing import Any
 
-import faiss
 import numpy as np
 
 from reloc.errors import MapError
+
+# Before faiss loads its bundled libgomp: idle OpenMP threads sleep instead of spinning
+# (see "Threads" above). An OMP_WAIT_POLICY already in the environment wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import faiss  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -110,7 +162,10 @@ _QUERY_BATCH = 1 << 20
 
 
 def set_num_threads(n: int | None = None) -> int:
-    """Set faiss' OpenMP thread count (process wide); None = all usable cores. Returns it."""
+    """Set faiss' OpenMP thread count for the calling thread; None = all usable cores.
+
+    OpenMP keeps the setting per thread: call it in every thread (and process) that
+    searches. Returns the count set."""
     if n is None:
         try:
             n = len(os.sched_getaffinity(0))
@@ -148,8 +203,9 @@ def _flat(codes: np.ndarray) -> Any:
 
     faiss' default (32 queries per batch) opens two OpenMP parallel regions per 32
     queries. Each region ends in a barrier, and on a busy machine a barrier waits
-    for a descheduled thread: measured on 2 busy cores, a 1000-descriptor query
-    took 800 ms instead of 14 ms, and assigning 10^6 descriptors minutes."""
+    for a descheduled thread: on 2 busy cores, a 1000-descriptor query against 10^7
+    descriptors took 800 ms instead of 14 ms, and adding 10^6 descriptors took
+    minutes."""
     q = faiss.IndexBinaryFlat(DESCRIPTOR_BITS)
     q.query_batch_size = _QUERY_BATCH
     if len(codes):
