@@ -732,13 +732,16 @@ FAISS_THREADS_ENV = "RELOC_FAISS_THREADS"
 def use_default_threads() -> int:
     """Apply reloc's faiss thread policy (process wide) and return the thread count.
 
-    One OpenMP thread unless ``$RELOC_FAISS_THREADS`` says otherwise: on a 2-core
-    machine with any other load, OpenMP's spinning threads time-slice so badly that a
-    2-thread search of one query image was measured at 0.78 s against 0.01 s with one
-    thread, and index training at 11.8 s against 1.5 s. Called when a map's index is
+    ``$RELOC_FAISS_THREADS`` if set (0 = all cores). Otherwise all cores when OpenMP
+    waits passively (``OMP_WAIT_POLICY=PASSIVE``, which this module sets unless the
+    environment already chose), else one thread: with spinning waits on a 2-core
+    machine under any other load, a 2-thread search of one query image was measured
+    at 0.78 s against 0.01 s with one thread. With passive waits, 2 threads cut the
+    retrieval of a 1000-frame map from 9.7 to 5.9 ms. Called when a map's index is
     built or loaded, never at import time.
     """
-    value = os.environ.get(FAISS_THREADS_ENV, "1")
+    passive = os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE"
+    value = os.environ.get(FAISS_THREADS_ENV, "0" if passive else "1")
     try:
         n = int(value)
     except ValueError:
