@@ -50,6 +50,44 @@ CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YA
                "(default: SEQUENCE_DIR/camera.yaml, else the preset named by the folder).")
 
 
+def matching_options(func):
+    """The localization pipeline options shared by ``reloc query`` and ``reloc evaluate``."""
+    options = [
+        click.option("--retrieval", type=click.Choice(["index", "exact"]), default="index",
+                     show_default=True,
+                     help="Candidate retrieval: binary index or every frame in turn."),
+        click.option("--top-k", type=click.IntRange(min=1, max=100), default=5,
+                     show_default=True, help="Candidate views verified geometrically."),
+        click.option("--ratio", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
+                     default=0.8, show_default=True, help="Lowe ratio of the Hamming matching."),
+        click.option("--mutual", is_flag=True, help="Require mutual nearest neighbours."),
+        click.option("--min-matches", type=click.IntRange(min=4), default=15,
+                     show_default=True, help="Matches a candidate needs to be verified."),
+        click.option("--min-inliers", type=click.IntRange(min=4), default=50,
+                     show_default=True, help="PnP inliers needed to accept a pose."),
+        click.option("--min-match-ratio", type=FiniteFloatRange(min=0.0, max=1.0), default=0.0,
+                     show_default=True, help="Seed paper's rule: no match below this fraction "
+                     "of matched keypoints (0=off)."),
+        click.option("--ransac-px", type=FiniteFloatRange(min=0.0, min_open=True, max=50.0),
+                     default=3.0, show_default=True,
+                     help="PnP and homography RANSAC threshold in pixels."),
+    ]
+    for opt in reversed(options):
+        func = opt(func)
+    return func
+
+
+def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inliers,
+                        min_match_ratio, ransac_px):
+    from reloc.localize import LocalizeConfig
+
+    return LocalizeConfig(retrieval=retrieval, top_k=top_k, ratio=ratio, mutual=mutual,
+                          min_matches=min_matches, min_inliers=min_inliers,
+                          min_match_ratio=min_match_ratio, pnp_ransac_px=ransac_px,
+                          homography_ransac_px=ransac_px)
+
+
+
 # ------------------------------------------------------------------------- build-map
 
 

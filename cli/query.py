@@ -10,7 +10,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, FiniteFloatRange, cli
+from reloc.cli.commands import config_from_options, matching_options
+from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
 from reloc.errors import FormatError, ImageError, RelocError
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
@@ -116,22 +117,7 @@ def format_human(d: dict) -> str:
               help="Text file with one image path per line.")
 @click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
               help="Camera of the query images when it differs from the map's.")
-@click.option("--retrieval", type=click.Choice(["index", "exact"]), default="index",
-              show_default=True, help="Candidate retrieval: binary index or every frame in turn.")
-@click.option("--top-k", type=click.IntRange(min=1, max=100), default=5, show_default=True,
-              help="Candidate views verified geometrically.")
-@click.option("--ratio", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0), default=0.8,
-              show_default=True, help="Lowe ratio of the Hamming matching.")
-@click.option("--mutual", is_flag=True, help="Require mutual nearest neighbours.")
-@click.option("--min-matches", type=click.IntRange(min=4), default=15, show_default=True,
-              help="Matches a candidate needs to be verified.")
-@click.option("--min-inliers", type=click.IntRange(min=4), default=50, show_default=True,
-              help="PnP inliers needed to accept a pose.")
-@click.option("--min-match-ratio", type=FiniteFloatRange(min=0.0, max=1.0), default=0.0,
-              show_default=True,
-              help="Seed paper's rule: no match below this fraction of matched keypoints (0=off).")
-@click.option("--ransac-px", type=FiniteFloatRange(min=0.0, min_open=True, max=50.0), default=3.0,
-              show_default=True, help="PnP and homography RANSAC threshold in pixels.")
+@matching_options
 @click.option("--depth", "depth_path", type=click.Path(path_type=Path), default=None,
               help="Depth PNG of the query (single image): distance from measured depth.")
 @click.option("--groundtruth", type=click.Path(path_type=Path), default=None,
@@ -151,7 +137,7 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
     With several images: 0 when all were processed.
     """
     from reloc.camera import resolve_camera
-    from reloc.localize import LocalizeConfig, load_localizer
+    from reloc.localize import load_localizer
     from reloc.query import QueryRunner
 
     if not images and from_list is None:
@@ -160,10 +146,8 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
         and not Path(images[0]).is_dir()
     if (depth_path or draw) and not single:
         raise click.UsageError("--depth and --draw take a single IMAGE")
-    config = LocalizeConfig(retrieval=retrieval, top_k=top_k, ratio=ratio, mutual=mutual,
-                            min_matches=min_matches, min_inliers=min_inliers,
-                            min_match_ratio=min_match_ratio, pnp_ransac_px=ransac_px,
-                            homography_ransac_px=ransac_px)
+    config = config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inliers,
+                                 min_match_ratio, ransac_px)
     cam = resolve_camera(camera) if camera else None
     localizer = load_localizer(map_path, config, cam)
     runner = QueryRunner(localizer, groundtruth=groundtruth)
