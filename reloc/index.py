@@ -631,15 +631,18 @@ def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any
 # --------------------------------------------------------------------------- votes
 
 
-def frame_votes(dist: np.ndarray, rows: np.ndarray, feature_frame: np.ndarray, n_frames: int,
-                ratio: float = 0.8, max_distance: int = 64) -> tuple[np.ndarray, np.ndarray]:
+def frame_votes(dist: np.ndarray, rows: np.ndarray, feature_frame: np.ndarray | None,
+                n_frames: int, ratio: float = 0.8, max_distance: int = 64, *,
+                feature_offsets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame ratio test over k-NN lists and the votes it gives each map frame.
 
     dist, rows: (M, k) from ``DescriptorIndex.search`` (sorted by distance per
     row; rows -1 are ignored). feature_frame: (N,) map frame of every feature
-    row. For each query descriptor i the neighbours are grouped by map frame;
-    in each frame its best neighbour (distance d1) *passes* if
-    ``d1 <= max_distance`` and ``d1 < ratio * d2``, where d2 is
+    row; or None and ``feature_offsets`` (F+1,) (frame f owns rows
+    offsets[f]:offsets[f+1]), which finds the frames of the neighbours only, by
+    binary search, instead of holding 8 bytes per map feature. For each query
+    descriptor i the neighbours are grouped by map frame; in each frame its best
+    neighbour (distance d1) *passes* if ``d1 <= max_distance`` and ``d1 < ratio * d2``, where d2 is
 
     * the second-best neighbour of i in the same frame, when the k-list holds one;
     * otherwise the largest distance in i's list (the k-th when the list is
@@ -665,16 +668,24 @@ def frame_votes(dist: np.ndarray, rows: np.ndarray, feature_frame: np.ndarray, n
     if dist.shape != rows.shape or dist.ndim != 2:
         raise ValueError(f"dist and rows must be (M, k) arrays of one shape, got {dist.shape} "
                          f"and {rows.shape}")
-    feature_frame = np.asarray(feature_frame)
     m, k = rows.shape
     if m == 0 or k == 0:
         return np.zeros(n_frames, np.int64), np.zeros((0, 3), np.int64)
     valid = rows >= 0
     if not valid.any():
         return np.zeros(n_frames, np.int64), np.zeros((0, 3), np.int64)
-    if rows.max() >= len(feature_frame):
-        raise ValueError("rows point past feature_frame")
-    frame = feature_frame[rows].astype(np.int64)  # (rows -1 read the last entry: masked below)
+    if feature_offsets is not None:
+        offsets = np.asarray(feature_offsets, np.int64)
+        if rows.max() >= offsets[-1]:
+            raise ValueError("rows point past feature_offsets")
+        frame = np.searchsorted(offsets, np.maximum(rows, 0), side="right") - 1
+    else:
+        if feature_frame is None:
+            raise ValueError("give feature_frame or feature_offsets")
+        feature_frame = np.asarray(feature_frame)
+        if rows.max() >= len(feature_frame):
+            raise ValueError("rows point past feature_frame")
+        frame = feature_frame[rows].astype(np.int64)  # (rows -1 read the last entry: masked)
     if frame.max() >= n_frames or frame.min() < 0:
         raise ValueError("feature_frame holds frames outside [0, n_frames)")
     frame[~valid] = n_frames  # sorts last, never votes

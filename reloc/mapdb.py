@@ -449,8 +449,34 @@ def _orb_config(d: Any, path: Path) -> OrbConfig:
         raise MapError(f"bad ORB settings: {exc}", where=path) from None
 
 
-def read_map(path: str | Path, load_index: bool = True) -> MapData:
-    """Read a whole map into memory; raises MapError for anything wrong with it."""
+def _array(h5: h5py.File, name: str, path: Path, mmap: bool) -> np.ndarray:
+    """A numeric dataset: a read-only ``np.memmap`` of the file where possible, else read.
+
+    Mapping needs a contiguous (unchunked, unfiltered), allocated dataset of a
+    native little-endian dtype -- how ``write_map`` stores every array.
+    """
+    if mmap and name in h5:
+        obj = h5[name]
+        if (isinstance(obj, h5py.Dataset) and obj.chunks is None and obj.size > 0
+                and obj.dtype.kind in "uif" and obj.dtype.byteorder in "<=|"):
+            offset = obj.id.get_offset()
+            if offset is not None and offset + obj.nbytes <= path.stat().st_size:
+                mapped = np.memmap(path, dtype=obj.dtype, mode="r", offset=offset,
+                                   shape=obj.shape)
+                return mapped.view(np.ndarray)  # a plain array; the map lives on as its base
+    return np.asarray(_dataset(h5, name, path))
+
+
+def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> MapData:
+    """Read a map; raises MapError for anything wrong with it.
+
+    With ``mmap`` (the default) the per-feature arrays and the index blob are
+    read-only memory maps of the file: loading costs the integrity check and
+    the small tables, the arrays are paged in as they are used (a query of an
+    index map touches the few frames it verifies), and processes sharing a map
+    share its pages. The file must then not be truncated or rewritten in place
+    while mapped (``write_map`` replaces files by renaming, which is safe).
+    """
     path = Path(path)
     if not path.exists():
         raise MapError("map file not found", where=path, hint="build one with reloc build-map")
@@ -497,14 +523,14 @@ def read_map(path: str | Path, load_index: bool = True) -> MapData:
             frames = _read_table(h5, "frames", path)
             offsets = np.asarray(_dataset(h5, "frames/feature_offsets", path), np.int64)
             feats = Features(**{
-                name: np.asarray(_dataset(h5, f"features/{name}", path))
+                name: _array(h5, f"features/{name}", path, mmap)
                 for name in _FEATURE_DTYPES
             })
             heldout = _read_table(h5, "heldout", path)
             blob = None
             kind, params = "", {}
             if load_index and "index" in h5:
-                blob = _dataset(h5, "index/blob", path)
+                blob = _array(h5, "index/blob", path, mmap)
                 kind = str(h5["index"].attrs.get("kind", ""))
                 params = json.loads(h5["index"].attrs.get("params", "{}"))
                 if not isinstance(params, dict):

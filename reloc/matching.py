@@ -76,7 +76,6 @@ class Retriever:
     def __init__(self, data: MapData, mode: RetrievalMode | str = RetrievalMode.INDEX):
         self.data = data
         self.mode = RetrievalMode(mode)
-        self.feature_frame = data.feature_frame
         self._bf = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._index = None
         if self.mode is RetrievalMode.INDEX:
@@ -137,8 +136,9 @@ class Retriever:
 
         assert self._index is not None
         dist, rows = self._index.search(query_desc, knn)
-        votes, matches = frame_votes(dist, rows, self.feature_frame, self.data.n_frames,
-                                     ratio=ratio, max_distance=max_distance)
+        votes, matches = frame_votes(dist, rows, None, self.data.n_frames, ratio=ratio,
+                                     max_distance=max_distance,
+                                     feature_offsets=self.data.feature_offsets)
         out = []
         for f in top_frames(votes, top_k):
             lo, hi = np.searchsorted(matches[:, 0], [f, f + 1])  # matches sorted by frame

@@ -277,6 +277,15 @@ def test_frame_votes_matches_a_reference_loop():
     np.testing.assert_array_equal(matches, np.array(expect, np.int64).reshape(-1, 3))
     np.testing.assert_array_equal(votes, np.bincount([e[0] for e in expect],
                                                      minlength=n_frames))
+    # the same from feature_offsets (frames found by binary search), with every odd
+    # frame empty: frame f becomes 2f
+    offsets = np.repeat(np.searchsorted(ff, np.arange(n_frames + 1)), 2)[1:]
+    v2, m2 = frame_votes(dist, rows, None, 2 * n_frames, ratio=0.8, max_distance=64,
+                         feature_offsets=offsets)
+    np.testing.assert_array_equal(v2[::2], votes)
+    assert not v2[1::2].any()
+    np.testing.assert_array_equal(m2[:, 0], 2 * matches[:, 0])
+    np.testing.assert_array_equal(m2[:, 1:], matches[:, 1:])
 
 
 def test_frame_votes_edge_cases():
@@ -289,3 +298,7 @@ def test_frame_votes_edge_cases():
         frame_votes(np.zeros((1, 2)), np.zeros((1, 3), np.int64), ff, 2)
     with pytest.raises(ValueError):
         frame_votes(np.zeros((1, 1)), np.array([[5]]), ff, 2)
+    with pytest.raises(ValueError, match="past feature_offsets"):
+        frame_votes(np.zeros((1, 1)), np.array([[5]]), None, 2, feature_offsets=[0, 1, 2])
+    with pytest.raises(ValueError, match="feature_frame or feature_offsets"):
+        frame_votes(np.zeros((1, 1)), np.array([[1]]), None, 2)

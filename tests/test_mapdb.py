@@ -64,6 +64,39 @@ def test_round_trip_every_array_and_attribute(tmp_path):
     np.testing.assert_array_equal(back.feature_frame, np.repeat([0, 1, 2], 5))
 
 
+def test_arrays_are_read_only_maps_of_the_file_unless_asked(tmp_path):
+    data = _fake_map()
+    path = write_map(tmp_path / "m.h5", data)
+    mapped, read = read_map(path), read_map(path, mmap=False)
+    for name in ("keypoints", "descriptors", "depth_m", "points_world"):
+        a, b = getattr(mapped.features, name), getattr(read.features, name)
+        assert isinstance(a.base, np.memmap) and not a.flags.writeable
+        assert type(a) is np.ndarray and b.flags.writeable and not isinstance(b.base, np.memmap)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, getattr(data.features, name))
+    assert isinstance(mapped.index_blob.base, np.memmap)
+    np.testing.assert_array_equal(mapped.index_blob, data.index_blob)
+    with pytest.raises(ValueError, match="read-only"):
+        mapped.features.descriptors[0, 0] = 1
+
+
+def test_chunked_datasets_are_read_not_mapped(tmp_path):
+    import h5py
+
+    from reloc.mapdb import _array
+
+    path = tmp_path / "c.h5"
+    with h5py.File(path, "w") as h5:
+        h5.create_dataset("chunked", data=np.arange(100, dtype=np.float32), chunks=(10,))
+        h5.create_dataset("gz", data=np.arange(100, dtype=np.float32), compression="gzip")
+        h5.create_dataset("plain", data=np.arange(100, dtype=">f4"))  # big-endian
+    with h5py.File(path, "r") as h5:
+        for name in ("chunked", "gz", "plain"):
+            a = _array(h5, name, path, mmap=True)
+            assert not isinstance(a.base, np.memmap)
+            np.testing.assert_array_equal(a, np.arange(100))
+
+
 def test_existing_map_needs_overwrite(tmp_path):
     path = write_map(tmp_path / "m.h5", _fake_map(seed=1))
     with pytest.raises(MapError, match="already exists"):
