@@ -131,6 +131,7 @@ class QueryRecord:
             "n_keypoints": r.n_keypoints,
             "n_matches": r.n_matches,
             "n_inliers": r.n_inliers,
+            "n_inliers_best_view": r.n_inliers_best_view,
             "match_ratio": r.match_ratio,
             "n_candidates": r.n_candidates,
             "reproj_rmse_px": r.reproj_rmse_px,

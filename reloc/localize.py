@@ -105,7 +105,8 @@ class Localization:
     best_frame_info: dict[str, Any] | None = None
     n_keypoints: int = 0
     n_matches: int = 0
-    n_inliers: int = 0
+    n_inliers: int = 0  # of the final pose, over the matches of all agreeing candidates
+    n_inliers_best_view: int = 0  # PnP inliers among the best view's matches alone
     match_ratio: float = 0.0
     n_candidates: int = 0
     t_world_cam: np.ndarray | None = None
@@ -163,6 +164,7 @@ class Localization:
             "n_keypoints": self.n_keypoints,
             "n_matches": self.n_matches,
             "n_inliers": self.n_inliers,
+            "n_inliers_best_view": self.n_inliers_best_view,
             "match_ratio": self.match_ratio,
             "homography": rel(self.homography, True),
             "essential": rel(self.essential, False),
@@ -270,7 +272,7 @@ class Localizer:
             return answer(STATUS_NO_MATCH,
                           f"too few inliers (best view {pnp.n_inliers} < {cfg.min_inliers})",
                           best_frame=cand.frame, best_frame_info=info, n_matches=cand.votes,
-                          n_inliers=pnp.n_inliers, **base)
+                          n_inliers=pnp.n_inliers, n_inliers_best_view=pnp.n_inliers, **base)
 
         if cfg.pool_candidates and len(usable) > 1:
             pnp = self._pooled_refine(usable, pnp, undist, K) or pnp
@@ -299,7 +301,8 @@ class Localizer:
         lap("pose", t)
         return answer(
             STATUS_LOCALIZED, "", best_frame=cand.frame, best_frame_info=info,
-            n_matches=cand.votes, n_inliers=pnp.n_inliers, t_world_cam=t_world_cam,
+            n_matches=cand.votes, n_inliers=pnp.n_inliers,
+            n_inliers_best_view=best[1].n_inliers, t_world_cam=t_world_cam,
             reproj_rmse_px=pnp.reproj_rmse_px, homography=hom, essential=ess,
             pnp_relative_R=pnp_rel, distance_m=distance, distance_source=source,
             distance_centre_m=centre, inlier_pairs=inlier_pairs, **base,

@@ -45,6 +45,10 @@ def test_heldout_frames_are_localized_accurately(heldout):
     assert np.median(trans) <= 0.02
     assert np.median(rot) <= 1.0
     assert trans.max() < 0.25 and rot.max() < 10.0  # no false accept among true scenes
+    # the best view's own inliers are among its matches; the pooled pose has at least as many
+    for r in localized:
+        assert 50 <= r["n_inliers_best_view"] <= r["n_matches"]
+        assert r["n_inliers"] >= r["n_inliers_best_view"]
 
 
 def test_best_view_is_a_sequence_neighbour(heldout):
