@@ -61,7 +61,8 @@ class QueryRunner:
             for p in paths:
                 yield p, self.one(p, depth_path)
             return
-        with ThreadPoolExecutor(max_workers=jobs) as pool:
+        pool = ThreadPoolExecutor(max_workers=jobs)
+        try:
             window: list = []
             for p in paths:
                 window.append((p, pool.submit(self.one, p, depth_path)))
@@ -70,3 +71,7 @@ class QueryRunner:
                     yield q, fut.result()
             for q, fut in window:
                 yield q, fut.result()
+        finally:
+            # on Ctrl-C (or a consumer that stops early) queued queries are dropped;
+            # only the ones already running are waited for
+            pool.shutdown(wait=True, cancel_futures=True)
