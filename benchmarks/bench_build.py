@@ -2,7 +2,13 @@
 
 Builds the same sequence (default: the shared fr1_xyz, 266 frames) with 1 and N
 worker processes, alternating, ``--repeats`` times each, and reports frames per
-second and the speed-up. The maps are checked to be identical.
+second and the speed-up (of the medians; ``min_s`` is the best run, the least
+disturbed by other load). The maps are checked to be identical. The machine's load
+average (1 min) is recorded before every build (after the first one it includes this
+benchmark's own previous build), and the CPU seconds of every build (this process and
+its workers): timings taken while other processes compete for the cores are not
+comparable (a quiet 2-core machine gives ``cpu_s / seconds`` ~1 with ``--jobs 1`` and
+~2 with ``--jobs 2``).
 
     python -m benchmarks.bench_build [--sequence DIR] [--jobs 2] [--repeats 3]
 """
@@ -10,15 +16,30 @@ second and the speed-up. The maps are checked to be identical.
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 from pathlib import Path
-
-import numpy as np
 
 from benchmarks.common import RESULTS_DIR, median, print_table, shared_data_dir, write_json
 
 
+def _cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _load() -> float:
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return float("nan")
+
+
 def main(argv: list[str] | None = None) -> None:
+    # imported here, not at module level: every worker process of the build imports
+    # this module (multiprocessing's spawn re-imports __main__)
+    import numpy as np
+
     from reloc.build import build_map, default_jobs
     from reloc.mapdb import read_map
 
@@ -31,12 +52,17 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
 
     times: dict[int, list[float]] = {1: [], args.jobs: []}
+    cpu: dict[int, list[float]] = {1: [], args.jobs: []}
+    loads: list[float] = []
     frames = 0
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeats):
             for jobs in (1, args.jobs):
+                loads.append(_load())
+                c0 = _cpu_s()
                 rep = build_map(args.sequence, Path(tmp) / f"j{jobs}.h5", jobs=jobs,
                                 overwrite=True, index="none")
+                cpu[jobs].append(_cpu_s() - c0)
                 times[jobs].append(rep.seconds)
                 frames = rep.n_mapped
         a, b = read_map(Path(tmp) / "j1.h5"), read_map(Path(tmp) / f"j{args.jobs}.h5")
@@ -45,14 +71,20 @@ def main(argv: list[str] | None = None) -> None:
                         for n in ("keypoints", "descriptors", "points_world"))
     rows = []
     for jobs, ts in times.items():
-        rows.append({"jobs": jobs, "frames": frames, "median_s": median(ts),
+        rows.append({"jobs": jobs, "frames": frames, "median_s": median(ts), "min_s": min(ts),
                      "frames_per_s": frames / median(ts),
-                     "speedup": median(times[1]) / median(ts)})
+                     "speedup": median(times[1]) / median(ts),
+                     "speedup_min": min(times[1]) / min(ts),
+                     "cores_used": median([c / t for c, t in zip(cpu[jobs], ts, strict=True)]),
+                     "runs_s": ts, "cpu_s": cpu[jobs]})
     print(f"build-map of {args.sequence.name}: {frames} mapped frames, {args.repeats} repeats, "
-          f"maps identical: {identical}")
-    print_table(rows, ["jobs", "frames", "median_s", "frames_per_s", "speedup"])
+          f"maps identical: {identical}, load average {min(loads):.2f}..{max(loads):.2f} "
+          f"on {os.cpu_count()} cpus")
+    print_table(rows, ["jobs", "frames", "median_s", "min_s", "frames_per_s", "speedup",
+                       "speedup_min", "cores_used"])
     write_json(args.out, {"benchmark": "build", "sequence": str(args.sequence),
-                          "repeats": args.repeats, "rows": rows, "identical": identical})
+                          "repeats": args.repeats, "rows": rows, "identical": identical,
+                          "load_average_1min": loads})
 
 
 if __name__ == "__main__":

@@ -5,6 +5,11 @@ raw image, keypoints undistorted with the camera model, depth read at the raw
 keypoint pixel (where TUM registers depth), back-projected to ``points_cam``
 and moved into the world with ``t_world_cam``. Frames with ``index % every ==
 offset`` are held out: recorded in the map but not mapped.
+
+With ``jobs > 1`` the frames are processed by spawned worker processes, started
+before the sequence is read so that their start-up overlaps it. The per-frame code
+is ``reloc._buildworker.frame_arrays`` for any number of jobs, so the map does not
+depend on it.
 """
 
 from __future__ import annotations
@@ -12,21 +17,27 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing
+import os
 import signal
-import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from reloc._buildworker import (
+    FrameArrays,
+    FrameSpec,
+    exit_with_parent,
+    frame_arrays,
+    ready,
+    run_chunk,
+    worker_init,
+)
 from reloc.camera import Camera, resolve_camera
-from reloc.features import OrbConfig, extract
-from reloc.images import read_depth, read_gray, sample_depth_m
+from reloc.features import OrbConfig
 from reloc.mapdb import Features, FrameTable, MapData, check_target, write_map
 from reloc.tum import DEFAULT_MAX_DT_S, Frame, load_sequence
 
@@ -52,50 +63,29 @@ class BuildReport:
     timings_s: dict[str, float] = field(default_factory=dict)
 
 
+def frame_spec(frame: Frame) -> FrameSpec:
+    """The plain values a worker needs of a mappable frame (depth and pose present)."""
+    assert frame.depth is not None and frame.t_world_cam is not None
+    return FrameSpec(frame.rgb, frame.depth, np.asarray(frame.t_world_cam, np.float64))
+
+
 def frame_features(
     root: Path, frame: Frame, camera: Camera, orb: OrbConfig
 ) -> Features:
     """ORB features, undistorted keypoints, depths and 3D points of one frame."""
-    assert frame.depth is not None and frame.t_world_cam is not None
-    size = (camera.width, camera.height)
-    gray = read_gray(root / frame.rgb, expected_size=size)
-    depth_raw = read_depth(root / frame.depth, expected_size=size)
-    keypoints, descriptors = extract(gray, orb)
-    undist = camera.undistort_points(keypoints[:, :2]).astype(np.float32)
-    depth_m = sample_depth_m(depth_raw, keypoints[:, :2], camera.depth_scale)
-    points_cam = camera.backproject(undist, depth_m).astype(np.float32)
-    rot = Rotation.from_quat(frame.t_world_cam[3:7])
-    points_world = (rot.apply(points_cam.astype(np.float64)) + frame.t_world_cam[:3])
-    return Features(
-        keypoints=keypoints,
-        keypoints_undist=undist,
-        descriptors=descriptors,
-        depth_m=depth_m.astype(np.float32),
-        points_cam=points_cam,
-        points_world=points_world.astype(np.float32),
-    )
+    return Features(*frame_arrays(root, frame_spec(frame), camera, orb))
 
 
-def _worker_init(parent_pid: int | None = None) -> None:
-    # Ctrl-C reaches every process of the terminal's process group; only the parent
-    # handles it (and stops the workers), so the workers print no tracebacks
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    cv2.setNumThreads(1)
-    if parent_pid is not None:
-        threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
+# kept under their old names (the worker-side code lives in reloc._buildworker)
+_worker_init = worker_init
+_exit_with_parent = exit_with_parent
 
-
-def _exit_with_parent(parent_pid: int) -> None:
-    """A worker whose parent died (SIGKILL) would wait for work forever: exit instead."""
-    import os
-
-    while os.getppid() == parent_pid:
-        time.sleep(0.5)
-    os._exit(1)
-
-
-def _worker_chunk(tasks: list[tuple[Path, Frame, Camera, OrbConfig]]) -> list[Features]:
-    return [frame_features(*t) for t in tasks]
+# Most frames per worker task: a task costs ~1 ms of hand-over (a frame of fr1 ~25 ms)
+_MAX_CHUNK_FRAMES = 8
+# Set in the environment of the worker processes (unless already set): a worker is
+# single-threaded, and OpenBLAS starting its thread pool would add ~0.07 s to the
+# start-up of each worker (numpy import)
+_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @contextlib.contextmanager
@@ -120,6 +110,39 @@ def _workers_ignore_sigint() -> Iterator[None]:
             signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
 
 
+@contextlib.contextmanager
+def _worker_environment() -> Iterator[None]:
+    """While worker processes start: ``_WORKER_ENV`` in the environment they inherit
+    (the variables a user set are kept); our own environment is restored afterwards."""
+    added = [k for k in _WORKER_ENV if k not in os.environ]
+    for k in added:
+        os.environ[k] = _WORKER_ENV[k]
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
+def _start_pool(jobs: int) -> ProcessPoolExecutor:
+    """``jobs`` worker processes, started now (they take ~0.2 s each to import cv2 and
+    numpy; the caller reads the sequence meanwhile)."""
+    # spawn, not fork: forking a process whose OpenCV thread pool has run deadlocks
+    ctx = multiprocessing.get_context("spawn")
+    with _workers_ignore_sigint(), _worker_environment():
+        pool = ProcessPoolExecutor(max_workers=jobs, initializer=worker_init,
+                                   initargs=(multiprocessing.current_process().pid,),
+                                   mp_context=ctx)
+        try:
+            # the pool spawns a process per submitted task (up to max_workers)
+            for _ in range(jobs):
+                pool.submit(ready)
+        except BaseException:
+            _stop_pool(pool)
+            raise
+    return pool
+
+
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Stop at once (Ctrl-C, or a worker's error): terminate the workers instead of
     waiting for the queued frames. Futures are not cancelled first -- Python 3.11's
@@ -132,43 +155,61 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
 
 
 def _run(
-    tasks: list[tuple[Path, Frame, Camera, OrbConfig]], jobs: int,
+    root: Path, specs: list[FrameSpec], camera: Camera, orb: OrbConfig,
+    pool: ProcessPoolExecutor | None, workers: int,
     progress: Callable[[Iterable], Iterable] | None,
-) -> list[Features]:
+) -> list[FrameArrays]:
+    """``frame_arrays`` of every frame, in order: in this process without a pool, else
+    in the pool's workers (told to exit on return, stopped at once on an error; the
+    caller joins them with ``pool.shutdown(wait=True)``)."""
     wrap = progress or (lambda it: it)
-    if jobs <= 1 or len(tasks) < 2:
-        return [frame_features(*t) for t in wrap(tasks)]
-    jobs = min(jobs, len(tasks))
-    chunk = max(1, min(16, len(tasks) // (4 * jobs)))
-    # spawn, not fork: forking a process whose OpenCV thread pool has run deadlocks
-    ctx = multiprocessing.get_context("spawn")
-    with _workers_ignore_sigint():
-        pool = ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init,
-                                   initargs=(multiprocessing.current_process().pid,),
-                                   mp_context=ctx)
-        try:
-            futures = [pool.submit(_worker_chunk, tasks[i:i + chunk])
-                       for i in range(0, len(tasks), chunk)]
-        except BaseException:
-            _stop_pool(pool)
-            raise
-
-    def results() -> Iterator[Features]:
-        for fut in futures:
-            yield from fut.result()
-
+    if pool is None:
+        return [frame_arrays(root, spec, camera, orb) for spec in wrap(specs)]
     try:
+        with _workers_ignore_sigint():  # a submit may start a worker
+            futures = [pool.submit(run_chunk, root, camera, orb, specs[a:b])
+                       for a, b in _chunks(len(specs), workers)]
+
+        def results() -> Iterator[FrameArrays]:
+            for fut in futures:
+                yield from fut.result()
+
         out = list(wrap(results()))
     except BaseException:
         _stop_pool(pool)
         raise
-    pool.shutdown(wait=True)
+    # the workers exit (~0.03 s) while the caller writes the map; it joins them after
+    pool.shutdown(wait=False)
     return out
 
 
-def default_jobs() -> int:
-    import os
+def _chunks(n: int, jobs: int) -> list[tuple[int, int]]:
+    """[start, stop) of the worker tasks of ``n`` frames: up to ``_MAX_CHUNK_FRAMES``
+    frames each while many remain, shrinking to 1 towards the end (guided scheduling:
+    few hand-overs, and the workers finish together)."""
+    out = []
+    start = 0
+    while start < n:
+        size = max(1, min(_MAX_CHUNK_FRAMES, (n - start) // (4 * jobs)))
+        out.append((start, start + size))
+        start += size
+    return out
 
+
+def _listed_frames(root: Path) -> int:
+    """Data rows of ``root/rgb.txt`` (an upper bound of the mappable frames), 0 if it
+    cannot be read (``load_sequence`` reports why)."""
+    path = root / "rgb.txt"
+    try:
+        if not path.is_file():  # missing, a folder, a FIFO ...
+            return 0
+        with open(path, "rb") as f:
+            return sum(1 for ln in f if ln.strip() and not ln.lstrip().startswith(b"#"))
+    except (OSError, ValueError):  # ValueError: NUL in the path
+        return 0
+
+
+def default_jobs() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:
@@ -194,71 +235,91 @@ def build_map(
     holdout_every / holdout_offset: frames with ``index % every == offset`` are
     held out (0 = none). index: retrieval index stored in the map (a kind of
     ``reloc.index.INDEX_KINDS``, "none", or None for ``reloc.index.DEFAULT_INDEX``).
-    progress: optional wrapper of the frame
-    iterator (e.g. tqdm). Returns a ``BuildReport``.
+    jobs: processes extracting features (1 = this one; the result is identical).
+    progress: optional wrapper of the frame iterator (e.g. tqdm). Returns a
+    ``BuildReport``.
     """
     t0 = time.perf_counter()
     orb = orb or OrbConfig()
     if holdout_every < 0 or (holdout_every and not 0 <= holdout_offset < holdout_every):
         raise ValueError("holdout_offset must lie in [0, holdout_every)")
     target = check_target(output, overwrite)
-    seq = load_sequence(sequence_dir, max_dt_s=max_dt_s)
-    cam = resolve_camera(camera, seq.root)
-    mapped: list[Frame] = []
-    heldout: list[Frame] = []
-    skipped = {"no_depth": 0, "no_groundtruth": 0}
-    for fr in seq.frames:
-        if holdout_every and fr.index % holdout_every == holdout_offset:
-            heldout.append(fr)
-        elif fr.t_world_cam is None:
-            skipped["no_groundtruth"] += 1
-        elif fr.depth is None:
-            skipped["no_depth"] += 1
-        else:
-            mapped.append(fr)
-    if not mapped:
-        from reloc.errors import SequenceError
+    root = Path(sequence_dir)
+    # start the workers first: they start up while this process reads the sequence
+    early = min(jobs, _listed_frames(root))
+    pool = _start_pool(early) if early > 1 else None
+    try:
+        seq = load_sequence(sequence_dir, max_dt_s=max_dt_s)
+        cam = resolve_camera(camera, seq.root)
+        mapped: list[Frame] = []
+        heldout: list[Frame] = []
+        skipped = {"no_depth": 0, "no_groundtruth": 0}
+        for fr in seq.frames:
+            if holdout_every and fr.index % holdout_every == holdout_offset:
+                heldout.append(fr)
+            elif fr.t_world_cam is None:
+                skipped["no_groundtruth"] += 1
+            elif fr.depth is None:
+                skipped["no_depth"] += 1
+            else:
+                mapped.append(fr)
+        if not mapped:
+            from reloc.errors import SequenceError
 
-        raise SequenceError(
-            "no frame can be mapped (each needs depth and ground truth, and not held out)",
-            where=seq.root,
-        )
-    t_read = time.perf_counter()
-    parts = _run([(seq.root, fr, cam, orb) for fr in mapped], jobs, progress)
+            raise SequenceError(
+                "no frame can be mapped (each needs depth and ground truth, and not held out)",
+                where=seq.root,
+            )
+        if len(mapped) < 2 and pool is not None:  # not worth a worker
+            _stop_pool(pool)
+            pool = None
+        t_read = time.perf_counter()
+        parts = _run(seq.root, [frame_spec(fr) for fr in mapped], cam, orb, pool, early,
+                     progress)
+    except BaseException:
+        if pool is not None:
+            _stop_pool(pool)
+        raise
     t_extract = time.perf_counter()
-    features = Features.concatenate(parts)
-    offsets = np.concatenate([[0], np.cumsum([len(p) for p in parts])]).astype(np.int64)
+    try:
+        features = Features.concatenate([Features(*p) for p in parts])
+        counts = [len(p.descriptors) for p in parts]
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
-    def table(frames: list[Frame]) -> FrameTable:
-        return FrameTable(
-            index=np.array([f.index for f in frames], np.int64),
-            timestamp_s=np.array([f.timestamp_s for f in frames], np.float64),
-            rgb=[f.rgb for f in frames],
-            depth=[f.depth or "" for f in frames],
-            t_world_cam=np.array(
-                [f.t_world_cam if f.t_world_cam is not None else np.full(7, np.nan)
-                 for f in frames], np.float64).reshape(-1, 7),
+        def table(frames: list[Frame]) -> FrameTable:
+            return FrameTable(
+                index=np.array([f.index for f in frames], np.int64),
+                timestamp_s=np.array([f.timestamp_s for f in frames], np.float64),
+                rgb=[f.rgb for f in frames],
+                depth=[f.depth or "" for f in frames],
+                t_world_cam=np.array(
+                    [f.t_world_cam if f.t_world_cam is not None else np.full(7, np.nan)
+                     for f in frames], np.float64).reshape(-1, 7),
+            )
+
+        data = MapData(
+            camera=cam, orb_config=orb, frames=table(mapped), feature_offsets=offsets,
+            features=features, heldout=table(heldout),
+            sequence_dir=str(seq.root.resolve()), sequence_name=seq.name, max_dt_s=max_dt_s,
+            holdout_every=holdout_every, holdout_offset=holdout_offset,
+            build={"n_frames": len(seq.frames), "skipped": skipped, "dropped": seq.dropped,
+                   "jobs": jobs},
         )
+        if index is None:
+            from reloc.index import DEFAULT_INDEX as index
+        if index != "none":
+            from reloc.index import build_index, use_default_threads
 
-    data = MapData(
-        camera=cam, orb_config=orb, frames=table(mapped), feature_offsets=offsets,
-        features=features, heldout=table(heldout),
-        sequence_dir=str(seq.root.resolve()), sequence_name=seq.name, max_dt_s=max_dt_s,
-        holdout_every=holdout_every, holdout_offset=holdout_offset,
-        build={"n_frames": len(seq.frames), "skipped": skipped, "dropped": seq.dropped,
-               "jobs": jobs},
-    )
-    if index is None:
-        from reloc.index import DEFAULT_INDEX as index
-    if index != "none":
-        from reloc.index import build_index, use_default_threads
-
-        use_default_threads()
-        idx = build_index(index, features.descriptors)
-        data.index_blob, data.index_kind, data.index_params = idx.serialize(), idx.kind, idx.params
-    t_index = time.perf_counter()
-    write_map(target, data, overwrite=overwrite)
-    t_end = time.perf_counter()
+            use_default_threads()
+            idx = build_index(index, features.descriptors)
+            data.index_blob, data.index_kind = idx.serialize(), idx.kind
+            data.index_params = idx.params
+        t_index = time.perf_counter()
+        write_map(target, data, overwrite=overwrite)
+        t_end = time.perf_counter()
+    finally:
+        if pool is not None:  # the workers have exited meanwhile
+            pool.shutdown(wait=True)
     n_feat = np.diff(offsets)
     valid = np.isfinite(features.depth_m)
     report = BuildReport(

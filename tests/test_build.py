@@ -88,7 +88,9 @@ def test_jobs_give_identical_maps(tmp_path, fr3_dir):
     a = build_map(fr3_dir, tmp_path / "a.h5", jobs=1, index="none")
     b = build_map(fr3_dir, tmp_path / "b.h5", jobs=2, index="none")
     ma, mb = read_map(a.path), read_map(b.path)
-    for name in ("keypoints", "descriptors", "points_world", "depth_m"):
+    np.testing.assert_array_equal(ma.feature_offsets, mb.feature_offsets)
+    for name in ("keypoints", "keypoints_undist", "descriptors", "depth_m", "points_cam",
+                 "points_world"):
         np.testing.assert_array_equal(getattr(ma.features, name), getattr(mb.features, name))
 
 
@@ -122,3 +124,64 @@ def test_synthetic_world_points_of_one_corner_agree(tmp_path, synth_dir):
     gap = np.linalg.norm(f.points_world[ia[same]] - f.points_world[ib[same]], axis=1)
     assert np.median(gap) < 0.005
     assert np.percentile(gap, 95) < 0.01
+
+
+def test_world_points_equal_scipy_rotation_bitwise(fr1_dir, fr3_dir):
+    """The workers rotate without scipy; the result is scipy's, bit for bit."""
+    from scipy.spatial.transform import Rotation
+
+    from reloc._buildworker import camera_to_world
+
+    rng = np.random.default_rng(0)
+    for seq_dir in (fr1_dir, fr3_dir):
+        for frame in load_sequence(seq_dir).frames[::5]:
+            if frame.t_world_cam is None:
+                continue
+            pose = frame.t_world_cam
+            pts = (rng.normal(size=(500, 3)) * 2.0).astype(np.float32).astype(np.float64)
+            expected = Rotation.from_quat(pose[3:7]).apply(pts) + pose[:3]
+            np.testing.assert_array_equal(camera_to_world(pts, pose), expected)
+
+
+def test_worker_task_imports_neither_scipy_nor_h5py(tmp_path, fr1_dir):
+    """A worker process only imports what a frame needs (start-up time of --jobs N)."""
+    import pickle
+    import subprocess
+    import sys
+
+    from reloc.build import frame_spec
+    from reloc.camera import resolve_camera
+    from reloc.features import OrbConfig
+
+    seq = load_sequence(fr1_dir)
+    frame = next(f for f in seq.frames if f.depth and f.t_world_cam is not None)
+    task = tmp_path / "task.pkl"
+    task.write_bytes(pickle.dumps((seq.root, resolve_camera(None, seq.root), OrbConfig(),
+                                   [frame_spec(frame)])))
+    code = ("import pickle, sys; from reloc._buildworker import run_chunk; "
+            f"out = run_chunk(*pickle.load(open({str(task)!r}, 'rb'))); "
+            "print(len(out[0].descriptors), "
+            "sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'h5py', 'faiss'}))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    n, heavy = res.stdout.split(" ", 1)
+    assert int(n) > 500 and heavy.strip() == "[]", res.stdout
+
+
+def test_error_in_a_worker_is_the_error_of_jobs_1(tmp_path, fr1_dir):
+    from helpers import make_mini_sequence
+
+    from reloc.build import build_map
+    from reloc.errors import ImageError
+
+    s = make_mini_sequence(fr1_dir, tmp_path / "rgbd_dataset_freiburg1_mini", n_frames=6)
+    bad = s.root / s.depth[3]
+    cv2.imwrite(str(bad), np.full((480, 640), 100, np.uint8))
+    errors = []
+    for jobs in (1, 2):
+        with pytest.raises(ImageError) as exc:
+            build_map(s.root, tmp_path / f"m{jobs}.h5", jobs=jobs, index="none")
+        errors.append(str(exc.value))
+        assert not (tmp_path / f"m{jobs}.h5").exists()
+    assert errors[0] == errors[1]
+    assert str(bad) in errors[0] and "expected 16-bit" in errors[0]
