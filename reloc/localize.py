@@ -187,8 +187,6 @@ class Localizer:
         self.config = config or LocalizeConfig()
         self.camera = camera or data.camera
         self.retriever = Retriever(data, self.config.retrieval)
-        feats = data.features
-        self._has_point = np.isfinite(feats.points_world).all(axis=1)
 
     def frame_info(self, f: int) -> dict[str, Any]:
         fr = self.data.frames
@@ -235,7 +233,8 @@ class Localizer:
         # keep the matches that have a 3D point
         usable = []
         for c in cands:
-            ok = self._has_point[c.map_rows]
+            # (looked up per candidate: a map-wide mask would read every point at load)
+            ok = np.isfinite(self.data.features.points_world[c.map_rows]).all(axis=1)
             usable.append(Candidate(c.frame, c.query_idx[ok], c.map_rows[ok], c.distances[ok]))
         t = lap("match", t)
         base = {"n_keypoints": n_kp, "match_ratio": match_ratio, "n_candidates": len(cands),
