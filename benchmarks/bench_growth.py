@@ -41,7 +41,8 @@ What is measured (each map size in fresh processes)
   cache (a cold read from disk adds the disk's time for the file size).
 * memory after load and after the queries: RSS and its anonymous part (RssAnon:
   memory the process owns; the rest is file-backed map pages, shared between
-  processes and reclaimable).
+  processes and reclaimable); the peak of RssAnon while querying and while building
+  (sampled every 50 ms) and the peak RSS (which counts the touched file pages too).
 * ``query``: median and p95 over the 54 queries (after 3 warm-up queries), the
   stage medians, localized share, median translation / rotation error.
 * ``file``: size of the map file.
@@ -58,6 +59,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -95,6 +97,30 @@ def _status(key: str) -> int:
 
 def _peak_rss() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+class AnonPeak:
+    """The peak of RssAnon (memory the process owns, without file-backed map pages),
+    sampled every 50 ms in a thread while in the ``with`` block."""
+
+    def __init__(self) -> None:
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _status("RssAnon"))
+            self._stop.wait(0.05)
+
+    def __enter__(self) -> AnonPeak:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _status("RssAnon"))
 
 
 # ------------------------------------------------------------------ building (subprocess)
@@ -187,6 +213,12 @@ def build_worker(args: argparse.Namespace) -> dict[str, Any]:
     from reloc.mapdb import read_map, write_map
 
     use_default_threads()
+    with AnonPeak() as anon:
+        out = _build(args, build_index, DEFAULT_INDEX, read_map, write_map)
+    return {**out, "peak_anon": anon.peak}
+
+
+def _build(args, build_index, kind, read_map, write_map) -> dict[str, Any]:
     real = read_map(args.real_map, load_index=False, mmap=False)
     distractor = read_map(args.distractor_map, load_index=False, mmap=False)
     with tempfile.TemporaryDirectory(dir=args.workdir) as scratch:
@@ -195,7 +227,7 @@ def build_worker(args: argparse.Namespace) -> dict[str, Any]:
                               Path(scratch))
         synth_s = time.perf_counter() - t
         t = time.perf_counter()
-        index = build_index(DEFAULT_INDEX, data.features.descriptors)
+        index = build_index(kind, data.features.descriptors)
         index_s = time.perf_counter() - t
         data.index_blob = index.serialize()
         data.index_kind, data.index_params = index.kind, dict(index.params)
@@ -213,6 +245,13 @@ def build_worker(args: argparse.Namespace) -> dict[str, Any]:
 
 def query_worker(args: argparse.Namespace) -> dict[str, Any]:
     """Load the map (3 times) and localize its held-out real frames end to end."""
+
+    with AnonPeak() as anon:
+        out = _query(args)
+    return {**out, "peak_anon": anon.peak}
+
+
+def _query(args: argparse.Namespace) -> dict[str, Any]:
     from reloc.images import read_gray
     from reloc.localize import LocalizeConfig, Localizer, QueryInput
     from reloc.mapdb import read_map
@@ -367,7 +406,9 @@ def main(argv: list[str] | None = None) -> None:
                    "anon_after_queries_MB": q["after_queries"]["rss_anon"] / 2**20,
                    "rss_after_queries_MB": q["after_queries"]["rss"] / 2**20,
                    "peak_rss_query_MB": q["peak_rss"] / 2**20,
+                   "peak_anon_query_MB": q["peak_anon"] / 2**20,
                    "peak_rss_build_MB": b["peak_rss"] / 2**20,
+                   "peak_anon_build_MB": b["peak_anon"] / 2**20,
                    "stage_median_ms": q["stage_median_ms"], "index_params": b["index_params"],
                    "synth_s": b["synth_s"], "load_all_s": q["load_s"]}
             rows.append(row)
@@ -377,7 +418,8 @@ def main(argv: list[str] | None = None) -> None:
                 path.unlink()
     cols = ["frames", "query_median_ms", "query_p95_ms", "localized", "wrong_place",
             "median_trans_cm", "load_s", "extract_s", "index_s", "write_s", "file_MB",
-            "anon_after_queries_MB", "rss_after_queries_MB", "peak_rss_build_MB"]
+            "anon_after_queries_MB", "rss_after_queries_MB", "peak_anon_query_MB",
+            "peak_anon_build_MB"]
     print()
     print_table(rows, cols)
     print("stage medians (ms): " + "; ".join(
