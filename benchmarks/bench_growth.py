@@ -353,7 +353,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="where maps and scratch files go (default: a temporary folder)")
     ap.add_argument("--flip-prob", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--keep", action="store_true", help="keep the maps in --workdir")
+    ap.add_argument("--keep", action="store_true",
+                    help="keep the maps in --workdir, and query (not rebuild) the maps an "
+                         "earlier --keep run left there with the same settings")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR / "growth.json")
     ap.add_argument("--plot", type=Path,
                     default=Path(__file__).resolve().parents[1] / "docs" / "growth.png")
@@ -389,8 +391,19 @@ def main(argv: list[str] | None = None) -> None:
         rows = []
         for size in sizes:
             path = work / f"growth_{size}.h5"
-            b = _run("build", size=size, map=path, real_map=real_map, distractor_map=dis_map,
-                     workdir=work, flip_prob=args.flip_prob, seed=args.seed)
+            sidecar = path.with_suffix(".build.json")
+            settings = {"size": size, "flip_prob": args.flip_prob, "seed": args.seed}
+            if args.keep and path.is_file() and sidecar.is_file() and \
+                    json.loads(sidecar.read_text()).get("settings") == settings:
+                b = json.loads(sidecar.read_text())  # --keep: the map of an earlier run
+                print(f"{size} frames: reusing {path} (built {b['built_utc']})", flush=True)
+            else:
+                b = _run("build", size=size, map=path, real_map=real_map,
+                         distractor_map=dis_map, workdir=work, flip_prob=args.flip_prob,
+                         seed=args.seed)
+                b.update(settings=settings,
+                         built_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+                sidecar.write_text(json.dumps(b))
             q = _run("query", map=path)
             row = {"frames": b["frames"], "features": b["features"],
                    "query_median_ms": q["median_ms"], "query_p95_ms": q["p95_ms"],
@@ -410,12 +423,14 @@ def main(argv: list[str] | None = None) -> None:
                    "peak_rss_build_MB": b["peak_rss"] / 2**20,
                    "peak_anon_build_MB": b["peak_anon"] / 2**20,
                    "stage_median_ms": q["stage_median_ms"], "index_params": b["index_params"],
-                   "synth_s": b["synth_s"], "load_all_s": q["load_s"]}
+                   "synth_s": b["synth_s"], "load_all_s": q["load_s"],
+                   "built_utc": b["built_utc"]}
             rows.append(row)
             print(f"{size} frames: query median {row['query_median_ms']:.1f} ms, "
                   f"load {row['load_s']:.2f} s, index {row['index_s']:.0f} s", flush=True)
             if not args.keep:
                 path.unlink()
+                sidecar.unlink()
     cols = ["frames", "query_median_ms", "query_p95_ms", "localized", "wrong_place",
             "median_trans_cm", "load_s", "extract_s", "index_s", "write_s", "file_MB",
             "anon_after_queries_MB", "rss_after_queries_MB", "peak_anon_query_MB",

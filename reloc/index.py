@@ -572,6 +572,20 @@ def _damaged(detail: str) -> MapError:
                     hint="rebuild the map with reloc build-map, or query with exact retrieval")
 
 
+def _read_blob(arr: np.ndarray) -> Any:
+    """faiss index from a byte array, read in place (``faiss.deserialize_index_binary``
+    first copies the whole blob into a C++ vector: 3.8 GB more at 10^8 descriptors)."""
+    pos = 0
+
+    def read(n: int) -> bytes:
+        nonlocal pos
+        chunk = arr[pos:pos + n].tobytes()
+        pos += len(chunk)
+        return chunk
+
+    return faiss.read_index_binary(faiss.PyCallbackIOReader(read))
+
+
 def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any] | None,
                descriptors: np.ndarray | None = None) -> DescriptorIndex:
     """An index back from ``serialize()`` output and its ``params``.
@@ -597,7 +611,7 @@ def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any
     if arr.size == 0:
         raise _damaged("empty blob")
     try:
-        idx = faiss.deserialize_index_binary(arr)
+        idx = _read_blob(arr)
     except Exception as exc:  # faiss raises RuntimeError; absurd sizes may raise MemoryError
         first = str(exc).strip().splitlines()
         raise _damaged(f"cannot deserialize: {first[0] if first else type(exc).__name__}"
