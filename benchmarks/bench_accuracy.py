@@ -15,6 +15,7 @@ and rotation errors with a 95 % paired bootstrap interval (queries resampled wit
 replacement, 2000 times; the same resample for both modes).
 
     python -m benchmarks.bench_accuracy [--data ../shared/data] [--phases 5]
+        [--sequence TUM_DIR ...]   (other sequences instead of the shared two)
 """
 
 from __future__ import annotations
@@ -75,6 +76,9 @@ def main(argv: list[str] | None = None) -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=shared_data_dir())
+    ap.add_argument("--sequence", type=Path, action="append", default=None,
+                    help="a TUM sequence folder to use instead of the shared fr1_xyz and "
+                         "fr3_teddy (repeatable)")
     ap.add_argument("--phases", type=int, default=HOLDOUT_EVERY,
                     help="holdout offsets to run, 1..5 (5 = every frame is a query once)")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR / "accuracy.json")
@@ -83,10 +87,12 @@ def main(argv: list[str] | None = None) -> None:
         ap.error(f"--phases must lie in 1..{HOLDOUT_EVERY}")
     rows, ratios = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for name in SEQUENCES:
+        seq_dirs = args.sequence or [args.data / "tum" / name for name in SEQUENCES]
+        for seq_dir in seq_dirs:
+            name = Path(seq_dir).name
             parts: dict[str, list[np.ndarray]] = {m: [] for m in MODES}
             for offset in range(args.phases):
-                path = build_map(args.data / "tum" / name, Path(tmp) / f"{name}-{offset}.h5",
+                path = build_map(seq_dir, Path(tmp) / f"{name}-{offset}.h5",
                                  holdout_every=HOLDOUT_EVERY, holdout_offset=offset,
                                  index="ivf").path
                 for m, v in localize_all(read_map(path)).items():

@@ -1,6 +1,7 @@
 """Growth: end-to-end query time, map load, build, memory and file size against map size.
 
-    python -m benchmarks.bench_growth [--sizes 1000,10000,100000] [--workdir DIR]
+    python -m benchmarks.bench_growth [--sizes 1000,10000,100000] [--workdir DIR] [--keep]
+        [--real TUM_DIR] [--distractor TUM_DIR]   (other sequences than the shared two)
 
 How the maps are made
 ---------------------
@@ -9,7 +10,8 @@ build-map`` with every 5th frame held out: 211 mapped frames with their real ORB
 features and depth-backed 3D points -- plus ``size - 211`` *distractor* frames, so
 that the queries have one true place among many others. Distractor frame j is a
 copy of mapped frame s = j mod 75 of the shared fr3_teddy map (every 5th frame held
-out; a different room), changed as follows:
+out; a different room), changed as follows (``--real`` and ``--distractor`` choose
+other sequences; the counts then change accordingly):
 
 * descriptors: every descriptor XORed with a bit-flip mask in which each of the
   256 bits is set independently with probability ``--flip-prob`` (default 0.05,
@@ -349,6 +351,12 @@ def main(argv: list[str] | None = None) -> None:
                     help="comma-separated map sizes in frames (>= 211); 100000 needs ~25 GB "
                          "of disk in --workdir, ~12 GB of RAM and ~15 min")
     ap.add_argument("--data", type=Path, default=shared_data_dir())
+    ap.add_argument("--real", type=Path, default=None,
+                    help="TUM sequence of the real map and the queries "
+                         "(default: the shared fr1_xyz)")
+    ap.add_argument("--distractor", type=Path, default=None,
+                    help="TUM sequence the distractors are copied from "
+                         "(default: the shared fr3_teddy)")
     ap.add_argument("--workdir", type=Path, default=None,
                     help="where maps and scratch files go (default: a temporary folder)")
     ap.add_argument("--flip-prob", type=float, default=0.05)
@@ -381,10 +389,12 @@ def main(argv: list[str] | None = None) -> None:
         work.mkdir(parents=True, exist_ok=True)
         real_map, dis_map = work / "real_fr1.h5", work / "distractor_fr3.h5"
         t = time.perf_counter()
-        rep = build_map(args.data / "tum" / REAL_SEQUENCE, real_map, overwrite=True,
+        real_dir = args.real or args.data / "tum" / REAL_SEQUENCE
+        dis_dir = args.distractor or args.data / "tum" / DISTRACTOR_SEQUENCE
+        rep = build_map(real_dir, real_map, overwrite=True,
                         holdout_every=HOLDOUT_EVERY, index="none", jobs=1)
         s_per_frame = (time.perf_counter() - t) / rep.n_mapped
-        build_map(args.data / "tum" / DISTRACTOR_SEQUENCE, dis_map, overwrite=True,
+        build_map(dis_dir, dis_map, overwrite=True,
                   holdout_every=HOLDOUT_EVERY, index="none")
         print(f"real fr1 build: {rep.n_mapped} frames, {s_per_frame * 1e3:.1f} ms per frame "
               f"(jobs 1)", flush=True)
@@ -392,7 +402,9 @@ def main(argv: list[str] | None = None) -> None:
         for size in sizes:
             path = work / f"growth_{size}.h5"
             sidecar = path.with_suffix(".build.json")
-            settings = {"size": size, "flip_prob": args.flip_prob, "seed": args.seed}
+            settings = {"size": size, "flip_prob": args.flip_prob, "seed": args.seed,
+                        "real": str(Path(real_dir).resolve()),
+                        "distractor": str(Path(dis_dir).resolve())}
             if args.keep and path.is_file() and sidecar.is_file() and \
                     json.loads(sidecar.read_text()).get("settings") == settings:
                 b = json.loads(sidecar.read_text())  # --keep: the map of an earlier run

@@ -125,7 +125,8 @@ _FEATURE_WIDTH = {"keypoints": 6, "keypoints_undist": 2, "descriptors": 32, "dep
 
 @dataclass
 class MapData:
-    """Everything a map file holds, in memory."""
+    """Everything a map file holds (the per-feature arrays and the index blob are
+    read-only memory maps of the file when it comes from ``read_map``)."""
 
     camera: Camera
     orb_config: OrbConfig
