@@ -35,10 +35,14 @@ folder, flushed, then renamed over the target. Readers open read-only without
 HDF5 file locking, so any number of queries can share one map.
 
 Integrity seal: the file starts with a 512-byte HDF5 *user block* (HDF5 and
-h5py skip it) holding ``RELOC-MAP 1``, the SHA-256 and the size of the rest of
+h5py skip it) holding ``RELOC-MAP 1``, a checksum and the size of the rest of
 the file. ``read_map`` checks both before HDF5 sees the file, so a truncated or
 damaged map is reported as such -- HDF5 itself can loop forever on some damaged
-files. Maps without the seal (HDF5 signature at byte 0) are read unchecked.
+files. Maps without the seal (HDF5 signature at byte 0) are read unchecked. The
+checksum is ``sha256-blocks-64MiB``: the SHA-256 of the concatenated SHA-256
+digests of consecutive 64 MiB blocks, computed by one thread per core (SHA-256
+runs at ~1.2 GB/s per core here, so a 12 GB map checks in ~5 s instead of ~11 s).
+Maps sealed with a plain ``sha256`` of the whole rest are still checked so.
 """
 
 from __future__ import annotations
@@ -236,7 +240,10 @@ def _pid_alive(pid: int) -> bool:
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 SEAL_MAGIC = b"RELOC-MAP 1\n"
 USERBLOCK_SIZE = 512
-_SEAL_LINE = re.compile(rb"^RELOC-MAP 1\nsha256 ([0-9a-f]{64})\nsize (\d{1,20})\n\x00*$")
+_SEAL_LINE = re.compile(
+    rb"^RELOC-MAP 1\n(sha256|sha256-blocks-64MiB) ([0-9a-f]{64})\nsize (\d{1,20})\n\x00*$")
+_SEAL_ALGORITHM = "sha256-blocks-64MiB"
+_HASH_BLOCK = 64 << 20
 
 
 def _looks_like_hdf5(path: Path) -> bool:
@@ -250,6 +257,7 @@ def _looks_like_hdf5(path: Path) -> bool:
 
 
 def _sha256_from(fh, offset: int) -> tuple[str, int]:
+    """Plain SHA-256 of the file from ``offset`` (the seal of older maps)."""
     digest = hashlib.sha256()
     fh.seek(offset)
     n = 0
@@ -261,11 +269,43 @@ def _sha256_from(fh, offset: int) -> tuple[str, int]:
         n += len(chunk)
 
 
+def _block_digest(fd: int, start: int, stop: int) -> bytes:
+    digest = hashlib.sha256()
+    pos = start
+    while pos < stop:
+        chunk = os.pread(fd, min(8 << 20, stop - pos), pos)
+        if not chunk:
+            break
+        digest.update(chunk)  # hashlib releases the GIL for large updates
+        pos += len(chunk)
+    return digest.digest()
+
+
+def _block_sha256_from(fh, offset: int) -> tuple[str, int]:
+    """``sha256-blocks-64MiB`` of the file from ``offset``, and the size hashed."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    fd = fh.fileno()
+    end = max(offset, os.fstat(fd).st_size)
+    starts = range(offset, end, _HASH_BLOCK)
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    if len(starts) <= 1 or cores <= 1:
+        digests = [_block_digest(fd, a, min(a + _HASH_BLOCK, end)) for a in starts]
+    else:
+        with ThreadPoolExecutor(max_workers=min(cores, 8, len(starts))) as pool:
+            digests = list(pool.map(lambda a: _block_digest(fd, a, min(a + _HASH_BLOCK, end)),
+                                    starts))
+    return hashlib.sha256(b"".join(digests)).hexdigest(), end - offset
+
+
 def _seal(path: Path) -> None:
     """Write the integrity seal into the user block of a closed map file."""
     with open(path, "r+b") as fh:
-        digest, size = _sha256_from(fh, USERBLOCK_SIZE)
-        header = SEAL_MAGIC + f"sha256 {digest}\nsize {size}\n".encode()
+        digest, size = _block_sha256_from(fh, USERBLOCK_SIZE)
+        header = SEAL_MAGIC + f"{_SEAL_ALGORITHM} {digest}\nsize {size}\n".encode()
         fh.seek(0)
         fh.write(header.ljust(USERBLOCK_SIZE, b"\x00"))
         fh.flush()
@@ -287,16 +327,17 @@ def _check_seal(path: Path) -> None:
             if m is None:
                 raise MapError("damaged map header", where=path,
                                hint="the file is damaged; rebuild it with reloc build-map")
-            digest, size = _sha256_from(fh, USERBLOCK_SIZE)
+            hasher = _sha256_from if m.group(1) == b"sha256" else _block_sha256_from
+            digest, size = hasher(fh, USERBLOCK_SIZE)
     except OSError as exc:
         raise MapError(f"cannot read map: {exc.strerror or exc}", where=path) from None
-    expected = int(m.group(2))
+    expected = int(m.group(3))
     if size != expected:
         raise MapError(f"truncated map file ({size + USERBLOCK_SIZE} of "
                        f"{expected + USERBLOCK_SIZE} bytes)" if size < expected else
                        f"map file has {size - expected} unexpected extra bytes", where=path,
                        hint="the file is incomplete or damaged; rebuild it with reloc build-map")
-    if digest != m.group(1).decode():
+    if digest != m.group(2).decode():
         raise MapError("map file is damaged (checksum mismatch)", where=path,
                        hint="rebuild it with reloc build-map")
 

@@ -150,3 +150,33 @@ def test_validate_rejects_inconsistent_arrays(tmp_path):
     with pytest.raises(MapError, match="depth_m"):
         write_map(tmp_path / "m.h5", data)
     assert not (tmp_path / "m.h5").exists()
+
+
+def test_seal_hashes_64mib_blocks_and_still_reads_plain_sha256_seals(tmp_path, monkeypatch):
+    import hashlib
+
+    from reloc import mapdb
+
+    # small blocks, so that a small map has several (and a partial last one)
+    monkeypatch.setattr(mapdb, "_HASH_BLOCK", 4096)
+    path = write_map(tmp_path / "m.h5", _fake_map())
+    raw = path.read_bytes()
+    rest = raw[mapdb.USERBLOCK_SIZE:]
+    assert len(rest) > 3 * 4096 and len(rest) % 4096
+    blocks = b"".join(hashlib.sha256(rest[i:i + 4096]).digest()
+                      for i in range(0, len(rest), 4096))
+    header = raw[:mapdb.USERBLOCK_SIZE].rstrip(b"\x00").decode()
+    assert header == (f"RELOC-MAP 1\nsha256-blocks-64MiB {hashlib.sha256(blocks).hexdigest()}"
+                      f"\nsize {len(rest)}\n")
+    read_map(path)
+    # a map sealed by an older reloc: plain SHA-256 of the rest of the file
+    old = (f"RELOC-MAP 1\nsha256 {hashlib.sha256(rest).hexdigest()}\nsize {len(rest)}\n"
+           ).encode().ljust(mapdb.USERBLOCK_SIZE, b"\x00")
+    path.write_bytes(old + rest)
+    np.testing.assert_array_equal(read_map(path).features.descriptors,
+                                  _fake_map().features.descriptors)
+    damaged = bytearray(old + rest)
+    damaged[-100] ^= 0x01
+    path.write_bytes(bytes(damaged))
+    with pytest.raises(MapError, match="checksum mismatch"):
+        read_map(path)
