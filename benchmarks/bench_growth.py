@@ -71,7 +71,6 @@ import numpy as np
 from benchmarks.common import (
     RESULTS_DIR,
     median,
-    percentile,
     print_table,
     shared_data_dir,
     write_json,
@@ -254,8 +253,8 @@ def query_worker(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _query(args: argparse.Namespace) -> dict[str, Any]:
-    from reloc.images import read_gray
-    from reloc.localize import LocalizeConfig, Localizer, QueryInput
+    from benchmarks.bench_query import run_queries
+    from reloc.localize import LocalizeConfig, Localizer
     from reloc.mapdb import read_map
 
     loads = []
@@ -267,31 +266,12 @@ def _query(args: argparse.Namespace) -> dict[str, Any]:
         loads.append(time.perf_counter() - t)
     after_load = {"rss": _status("VmRSS"), "rss_anon": _status("RssAnon")}
     todo = [i for i in range(len(data.heldout)) if np.isfinite(data.heldout.t_world_cam[i]).all()]
-    images = [read_gray(Path(data.sequence_dir) / data.heldout.rgb[i]) for i in todo]
-    for img in images[:WARMUP]:
-        loc.localize(QueryInput(img))
-    total, te, re = [], [], []
-    stages: dict[str, list[float]] = {k: [] for k in ("extract", "retrieve", "match",
-                                                      "verify", "pose")}
-    wrong = 0
-    for i, img in zip(todo, images, strict=True):
-        gt = data.heldout.t_world_cam[i]
-        t = time.perf_counter()
-        r = loc.localize(QueryInput(img, gt_t_world_cam=gt))
-        total.append((time.perf_counter() - t) * 1e3)
-        for k in stages:
-            stages[k].append(r.timings_ms[k])
-        if r.localized:
-            if r.gt["trans_err_m"] > WRONG_PLACE_M:
-                wrong += 1
-            else:
-                te.append(r.gt["trans_err_m"])
-                re.append(r.gt["rot_err_deg"])
-    return {"load_s": loads, "queries": len(images), "localized": len(te) + wrong,
-            "wrong_place": wrong, "median_ms": median(total), "p95_ms": percentile(total, 95),
-            "stage_median_ms": {k: median(v) for k, v in stages.items()},
-            "median_trans_cm": 100 * median(te), "median_rot_deg": median(re),
-            "after_load": after_load,
+    res = run_queries(loc, data, todo, warmup=WARMUP, wrong_place_m=WRONG_PLACE_M)
+    return {"load_s": loads, "queries": res["n"], "localized": res["localized"],
+            "wrong_place": res["wrong_place"], "median_ms": res["median_ms"],
+            "p95_ms": res["p95_ms"], "stage_median_ms": res["stage_median_ms"],
+            "median_trans_cm": 100 * res["median_trans_err_m"],
+            "median_rot_deg": res["median_rot_err_deg"], "after_load": after_load,
             "after_queries": {"rss": _status("VmRSS"), "rss_anon": _status("RssAnon")},
             "peak_rss": _peak_rss()}
 

@@ -49,15 +49,23 @@ def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
     return map_path
 
 
-def run_queries(localizer, data, rows: range) -> dict:
+def run_queries(localizer, data, rows, warmup: int = 1,
+                wrong_place_m: float = float("inf")) -> dict:
+    """Localize the held-out frames ``rows`` end to end after ``warmup`` untimed queries.
+
+    A pose more than ``wrong_place_m`` from the ground truth counts as ``wrong_place``
+    (localized, but elsewhere) and stays out of the error medians.
+    """
     from reloc.images import read_gray
     from reloc.localize import QueryInput
 
+    rows = list(rows)
     images = [read_gray(Path(data.sequence_dir) / data.heldout.rgb[i]) for i in rows]
-    localizer.localize(QueryInput(images[0]))  # warm-up
+    for img in images[:warmup]:
+        localizer.localize(QueryInput(img))
     total, stages, te, re = [], {k: [] for k in ("extract", "retrieve", "match", "verify",
                                                  "pose")}, [], []
-    n_loc = 0
+    n_loc = wrong = 0
     for i, img in zip(rows, images, strict=True):
         gt = data.heldout.t_world_cam[i]
         t = time.perf_counter()
@@ -67,10 +75,13 @@ def run_queries(localizer, data, rows: range) -> dict:
             stages[k].append(r.timings_ms[k])
         if r.localized:
             n_loc += 1
-            te.append(r.gt["trans_err_m"])
-            re.append(r.gt["rot_err_deg"])
-    return {"n": len(images), "localized": n_loc, "median_ms": median(total),
-            "p95_ms": percentile(total, 95),
+            if r.gt["trans_err_m"] > wrong_place_m:
+                wrong += 1
+            else:
+                te.append(r.gt["trans_err_m"])
+                re.append(r.gt["rot_err_deg"])
+    return {"n": len(images), "localized": n_loc, "wrong_place": wrong,
+            "median_ms": median(total), "p95_ms": percentile(total, 95),
             "stage_median_ms": {k: median(v) for k, v in stages.items()},
             "median_trans_err_m": median(te), "median_rot_err_deg": median(re)}
 
