@@ -108,6 +108,11 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
               help="Hold out frames with index %% N == K (the queries of reloc evaluate).")
 @click.option("--holdout-offset", type=click.IntRange(min=0), default=0, show_default=True,
               help="K in --holdout-every.")
+@click.option("--range", "range_text", default=None, metavar="START:END",
+              help="Map only the frames in this time range, in seconds from the first frame "
+              "(end exclusive; 0:15, :15 or 15:); the others are held out.")
+@click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Map every N-th frame (of those in --range); the others are held out.")
 @click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0), default=0.02,
               show_default=True, help="Association tolerance in seconds (depth and ground truth).")
 @click.option("--index", "index_kind", default=None, callback=lambda c, p, v: _check_index(v),
@@ -118,9 +123,10 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
 @click.option("--overwrite", is_flag=True, help="Replace an existing map.")
 @verbosity_options
 def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, fast_threshold,
-                  holdout_every, holdout_offset, max_dt, index_kind, jobs, overwrite):
+                  holdout_every, holdout_offset, range_text, stride, max_dt, index_kind, jobs,
+                  overwrite):
     """Build a map of SEQUENCE_DIR (a TUM RGB-D sequence folder) into one HDF5 file."""
-    from reloc.build import build_map, default_jobs
+    from reloc.build import build_map, default_jobs, parse_range
     from reloc.features import OrbConfig
 
     ctx = click.get_current_context()
@@ -131,6 +137,12 @@ def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, 
     if holdout_every and holdout_offset >= holdout_every:
         raise click.BadParameter(f"{holdout_offset} is not smaller than --holdout-every "
                                  f"({holdout_every})", param_hint="'--holdout-offset'")
+    range_s = (None, None)
+    if range_text is not None:
+        try:
+            range_s = parse_range(range_text)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="'--range'") from None
     if index_kind is None:
         try:
             from reloc.index import DEFAULT_INDEX as index_kind
@@ -141,7 +153,8 @@ def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, 
     with progress_bar(not _quiet(), desc="build-map") as wrap:
         report = build_map(
             sequence_dir, output, camera=camera, orb=orb, holdout_every=holdout_every or 0,
-            holdout_offset=holdout_offset, max_dt_s=max_dt, overwrite=overwrite,
+            holdout_offset=holdout_offset, range_s=range_s, stride=stride, max_dt_s=max_dt,
+            overwrite=overwrite,
             jobs=jobs or default_jobs(), index=index_kind, progress=wrap,
         )
     if _quiet():

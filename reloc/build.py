@@ -30,7 +30,6 @@ import numpy as np
 from reloc._buildworker import (
     FrameArrays,
     FrameSpec,
-    exit_with_parent,
     frame_arrays,
     ready,
     run_chunk,
@@ -76,9 +75,86 @@ def frame_features(
     return Features(*frame_arrays(root, frame_spec(frame), camera, orb))
 
 
-# kept under their old names (the worker-side code lives in reloc._buildworker)
-_worker_init = worker_init
-_exit_with_parent = exit_with_parent
+@dataclass(frozen=True)
+class FrameSelection:
+    """Which frames of a sequence are mapped; every other frame is held out (recorded
+    in the map as a query of ``reloc evaluate``, not mapped).
+
+    range_s: (start, end) in seconds from the first colour frame, end exclusive,
+    either side None for open; stride: map every N-th frame of those in the range
+    (counted from the first of them); holdout_every / holdout_offset: of those,
+    frames with ``index % every == offset`` are held out too (0 = none).
+    """
+
+    range_s: tuple[float | None, float | None] = (None, None)
+    stride: int = 1
+    holdout_every: int = 0
+    holdout_offset: int = 0
+
+    def __post_init__(self) -> None:
+        start, end = self.range_s
+        for v in (start, end):
+            if v is not None and not np.isfinite(v):
+                raise ValueError("range bounds must be finite seconds")
+        if start is not None and end is not None and not start < end:
+            raise ValueError(f"range start {start} must lie before its end {end}")
+        if self.stride < 1:
+            raise ValueError("stride must be >= 1")
+        if self.holdout_every < 0 or (self.holdout_every and
+                                      not 0 <= self.holdout_offset < self.holdout_every):
+            raise ValueError("holdout_offset must lie in [0, holdout_every)")
+
+    @property
+    def is_default(self) -> bool:
+        return self == FrameSelection(holdout_every=self.holdout_every,
+                                      holdout_offset=self.holdout_offset)
+
+    def mapped_roles(self, frames: list[Frame]) -> list[bool]:
+        """Per frame: True when it is to be mapped (if it has depth and ground truth)."""
+        if not frames:
+            return []
+        t0 = frames[0].timestamp_s
+        start, end = self.range_s
+        out = []
+        n_in_range = 0
+        for fr in frames:
+            rel = fr.timestamp_s - t0
+            inside = (start is None or rel >= start - 1e-6) and (end is None or rel < end - 1e-6)
+            take = inside and n_in_range % self.stride == 0
+            n_in_range += inside
+            if self.holdout_every and fr.index % self.holdout_every == self.holdout_offset:
+                take = False
+            out.append(take)
+        return out
+
+    def to_dict(self) -> dict:
+        return {"range_s": list(self.range_s), "stride": self.stride,
+                "holdout_every": self.holdout_every, "holdout_offset": self.holdout_offset}
+
+
+def parse_range(text: str) -> tuple[float | None, float | None]:
+    """``"START:END"`` in seconds (either side may be empty) -> (start, end)."""
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise ValueError(f"{text!r} is not START:END (seconds from the first frame, "
+                         "e.g. 0:15, :15 or 15:)")
+    out = []
+    for p in parts:
+        p = p.strip()
+        if not p:
+            out.append(None)
+            continue
+        try:
+            v = float(p)
+        except ValueError:
+            raise ValueError(f"{p!r} in {text!r} is not a number of seconds") from None
+        if not np.isfinite(v):
+            raise ValueError(f"{p!r} in {text!r} is not a finite number of seconds")
+        out.append(v)
+    start, end = out
+    if start is not None and end is not None and not start < end:
+        raise ValueError(f"the start of {text!r} must lie before its end")
+    return start, end
 
 # Most frames per worker task: a task costs ~1 ms of hand-over (a frame of fr1 ~25 ms)
 _MAX_CHUNK_FRAMES = 8
@@ -224,6 +300,8 @@ def build_map(
     orb: OrbConfig | None = None,
     holdout_every: int = 0,
     holdout_offset: int = 0,
+    range_s: tuple[float | None, float | None] = (None, None),
+    stride: int = 1,
     max_dt_s: float = DEFAULT_MAX_DT_S,
     overwrite: bool = False,
     jobs: int = 1,
@@ -233,16 +311,19 @@ def build_map(
     """Build a map of ``sequence_dir`` and write it atomically to ``output``.
 
     holdout_every / holdout_offset: frames with ``index % every == offset`` are
-    held out (0 = none). index: retrieval index stored in the map (a kind of
-    ``reloc.index.INDEX_KINDS``, "none", or None for ``reloc.index.DEFAULT_INDEX``).
+    held out (0 = none). range_s / stride: map only the frames in a time range
+    (seconds from the first colour frame, end exclusive) and of those every N-th;
+    the frames left out are held out as well (``FrameSelection``). index: retrieval
+    index stored in the map (a kind of ``reloc.index.INDEX_KINDS``, "none", or None
+    for ``reloc.index.DEFAULT_INDEX``).
     jobs: processes extracting features (1 = this one; the result is identical).
     progress: optional wrapper of the frame iterator (e.g. tqdm). Returns a
     ``BuildReport``.
     """
     t0 = time.perf_counter()
     orb = orb or OrbConfig()
-    if holdout_every < 0 or (holdout_every and not 0 <= holdout_offset < holdout_every):
-        raise ValueError("holdout_offset must lie in [0, holdout_every)")
+    selection = FrameSelection(range_s=tuple(range_s), stride=stride,  # type: ignore[arg-type]
+                               holdout_every=holdout_every, holdout_offset=holdout_offset)
     target = check_target(output, overwrite)
     root = Path(sequence_dir)
     # start the workers first: they start up while this process reads the sequence
@@ -254,8 +335,8 @@ def build_map(
         mapped: list[Frame] = []
         heldout: list[Frame] = []
         skipped = {"no_depth": 0, "no_groundtruth": 0}
-        for fr in seq.frames:
-            if holdout_every and fr.index % holdout_every == holdout_offset:
+        for fr, take in zip(seq.frames, selection.mapped_roles(seq.frames), strict=True):
+            if not take:
                 heldout.append(fr)
             elif fr.t_world_cam is None:
                 skipped["no_groundtruth"] += 1
@@ -267,7 +348,8 @@ def build_map(
             from reloc.errors import SequenceError
 
             raise SequenceError(
-                "no frame can be mapped (each needs depth and ground truth, and not held out)",
+                "no frame can be mapped (each needs depth and ground truth, and not held out"
+                + ("" if selection.is_default else ", in --range and on --stride") + ")",
                 where=seq.root,
             )
         if len(mapped) < 2 and pool is not None:  # not worth a worker
@@ -303,7 +385,7 @@ def build_map(
             sequence_dir=str(seq.root.resolve()), sequence_name=seq.name, max_dt_s=max_dt_s,
             holdout_every=holdout_every, holdout_offset=holdout_offset,
             build={"n_frames": len(seq.frames), "skipped": skipped, "dropped": seq.dropped,
-                   "jobs": jobs},
+                   "jobs": jobs, "selection": selection.to_dict()},
         )
         if index is None:
             from reloc.index import DEFAULT_INDEX as index
