@@ -23,6 +23,7 @@ import numpy as np
 
 from reloc.camera import Camera
 from reloc.features import OrbConfig, extract
+from reloc.geometry import camera_to_world
 from reloc.images import read_depth, read_gray, sample_depth_m
 
 
@@ -43,34 +44,6 @@ class FrameSpec(NamedTuple):
     rgb: str  # colour image, relative to the sequence folder
     depth: str  # depth image, relative to the sequence folder
     t_world_cam: np.ndarray  # (7,) float64: tx ty tz qx qy qz qw (TUM order)
-
-
-def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Unit-normalized quaternion (x, y, z, w) -> (3, 3) float64 rotation matrix.
-
-    The same operations as scipy's ``Rotation.from_quat(q).as_matrix()`` (bitwise equal
-    results), without importing scipy.
-    """
-    q = np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
-    x, y, z, w = (q / np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])).tolist()
-    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
-    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
-    return np.array([
-        [x2 - y2 - z2 + w2, 2.0 * (xy - zw), 2.0 * (xz + yw)],
-        [2.0 * (xy + zw), -x2 + y2 - z2 + w2, 2.0 * (yz - xw)],
-        [2.0 * (xz - yw), 2.0 * (yz + xw), -x2 - y2 + z2 + w2],
-    ], dtype=np.float64)
-
-
-def camera_to_world(points_cam: np.ndarray, t_world_cam: np.ndarray) -> np.ndarray:
-    """Camera-frame points (N, 3) -> world-frame points (N, 3) float64, metres.
-
-    t_world_cam: (7,) tx ty tz qx qy qz qw. Equals scipy's
-    ``Rotation.from_quat(q).apply(points) + t`` (checked bitwise on the TUM sequences).
-    """
-    pose = np.asarray(t_world_cam, dtype=np.float64).reshape(7)
-    pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-    return pts @ quat_to_matrix(pose[3:7]).T + pose[:3]
 
 
 def frame_arrays(

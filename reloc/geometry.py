@@ -15,36 +15,89 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 # ----------------------------------------------------------------------- rotations
+# (no scipy here: the build workers import this module, and scipy costs them ~0.3 s)
 
 
-def quat_angle_deg(q1_xyzw: np.ndarray, q2_xyzw: np.ndarray) -> float:
-    """The paper's angle between two orientations: q3 = q1 * conj(q2), theta = 2 acos(|w3|).
+def quat_xyzw_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Quaternion (x, y, z, w), normalized first -> (3, 3) float64 rotation matrix.
 
-    Sign-invariant (q and -q give the same theta); result in [0, 180] degrees.
+    The same operations as scipy's ``Rotation.from_quat(q).as_matrix()`` (bitwise
+    equal results, tested).
+    """
+    q = np.asarray(quat_xyzw, dtype=np.float64).reshape(4)
+    x, y, z, w = (q / np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])).tolist()
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array([
+        [x2 - y2 - z2 + w2, 2.0 * (xy - zw), 2.0 * (xz + yw)],
+        [2.0 * (xy + zw), -x2 + y2 - z2 + w2, 2.0 * (yz - xw)],
+        [2.0 * (xz - yw), 2.0 * (yz + xw), -x2 - y2 + z2 + w2],
+    ], dtype=np.float64)
+
+
+def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """3x3 rotation -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's method:
+    the largest of w, x, y, z is computed from the diagonal, the rest from it)."""
+    m = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    cands = (tr, m[0, 0], m[1, 1], m[2, 2])
+    i = int(np.argmax(cands))
+    if i == 0:
+        w = 0.5 * np.sqrt(max(1.0 + tr, 0.0))
+        f = 0.25 / w
+        q = np.array([(m[2, 1] - m[1, 2]) * f, (m[0, 2] - m[2, 0]) * f,
+                      (m[1, 0] - m[0, 1]) * f, w])
+    else:
+        a = i - 1
+        b, c = (a + 1) % 3, (a + 2) % 3
+        v = np.zeros(3)
+        v[a] = 0.5 * np.sqrt(max(1.0 + m[a, a] - m[b, b] - m[c, c], 0.0))
+        f = 0.25 / v[a]
+        v[b] = (m[b, a] + m[a, b]) * f
+        v[c] = (m[c, a] + m[a, c]) * f
+        q = np.array([v[0], v[1], v[2], (m[c, b] - m[b, c]) * f])
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def quat_angles_deg(q1_xyzw: np.ndarray, q2_xyzw: np.ndarray) -> np.ndarray:
+    """Angles in degrees between orientations given as (..., 4) xyzw quaternions.
+
+    The seed paper's angle: q3 = q1 * conj(q2), theta = 2 acos(|w3|), computed as
+    2 atan2(|vec(q3)|, |w3|) (both normalised first) so that it stays accurate near
+    0 and 180 degrees. Sign-invariant (q and -q give the same angle), in [0, 180].
+    Rows with a NaN (or a zero quaternion) give NaN.
     """
     q1 = np.asarray(q1_xyzw, dtype=np.float64)
     q2 = np.asarray(q2_xyzw, dtype=np.float64)
-    q1 = q1 / np.linalg.norm(q1)
-    q2 = q2 / np.linalg.norm(q2)
-    x1, y1, z1, w1 = q1
-    x2, y2, z2, w2 = -q2[0], -q2[1], -q2[2], q2[3]  # conj(q2)
+    if q1.shape != q2.shape or q1.shape[-1:] != (4,):
+        raise ValueError(f"quaternion arrays must be (..., 4) of one shape: {q1.shape} vs "
+                         f"{q2.shape}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q1 = q1 / np.linalg.norm(q1, axis=-1, keepdims=True)
+        q2 = q2 / np.linalg.norm(q2, axis=-1, keepdims=True)
+    x1, y1, z1, w1 = np.moveaxis(q1, -1, 0)
+    x2, y2, z2, w2 = -q2[..., 0], -q2[..., 1], -q2[..., 2], q2[..., 3]  # conj(q2)
     w3 = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    # |w3| = |<q1, q2>|; 2 acos is ill-conditioned near 0, use atan2 of the vector part
     x3 = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
     y3 = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
     z3 = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
     vec = np.sqrt(x3 * x3 + y3 * y3 + z3 * z3)
-    return float(np.degrees(2.0 * np.arctan2(vec, abs(w3))))
+    return np.degrees(2.0 * np.arctan2(vec, np.abs(w3)))
+
+
+def quat_angle_deg(q1_xyzw: np.ndarray, q2_xyzw: np.ndarray) -> float:
+    """``quat_angles_deg`` of two single quaternions, as a float."""
+    return float(quat_angles_deg(np.reshape(q1_xyzw, 4), np.reshape(q2_xyzw, 4)))
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Rotation angle of a 3x3 rotation matrix, in [0, 180] degrees.
 
     atan2(|axis part|, cos part) stays accurate near 0 and 180 degrees (arccos of the
-    trace alone does not), and is ~30x cheaper than going through scipy.
+    trace alone does not).
     """
     R = np.asarray(R, dtype=np.float64)
     sin_part = 0.5 * np.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2
@@ -58,21 +111,12 @@ def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return rotation_angle_deg(np.asarray(R_a).T @ np.asarray(R_b))
 
 
-def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """3x3 rotation -> unit quaternion (x, y, z, w) with w >= 0."""
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
-    return -q if q[3] < 0 else q
-
-
-def quat_xyzw_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
-    return Rotation.from_quat(np.asarray(q_xyzw, dtype=np.float64)).as_matrix()
-
-
 def axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
     """Unit axis (3,) and angle in degrees of a rotation matrix (axis z for identity)."""
-    rotvec = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec()
-    angle = float(np.linalg.norm(rotvec))
-    axis = rotvec / angle if angle > 1e-12 else np.array([0.0, 0.0, 1.0])
+    q = matrix_to_quat_xyzw(R)
+    norm = float(np.linalg.norm(q[:3]))
+    angle = 2.0 * np.arctan2(norm, q[3])
+    axis = q[:3] / norm if norm > 1e-12 else np.array([0.0, 0.0, 1.0])
     return axis, float(np.degrees(angle))
 
 
@@ -85,6 +129,13 @@ def pose_tum_to_matrix(t_world_cam: np.ndarray) -> np.ndarray:
     return T
 
 
+def cam_from_world(t_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(7,) TUM pose -> (R_cam_world, t_cam_world) with X_cam = R X_world + t."""
+    p = np.asarray(t_world_cam, dtype=np.float64)
+    R_wc = quat_xyzw_to_matrix(p[3:7])
+    return R_wc.T, -R_wc.T @ p[:3]
+
+
 def cam_from_world_to_tum(R_cam_world: np.ndarray, t_cam_world: np.ndarray) -> np.ndarray:
     """(R, t) with X_cam = R X_world + t -> (7,) t_world_cam tx ty tz qx qy qz qw."""
     R_wc = np.asarray(R_cam_world, dtype=np.float64).T
@@ -92,16 +143,47 @@ def cam_from_world_to_tum(R_cam_world: np.ndarray, t_cam_world: np.ndarray) -> n
     return np.concatenate([position, matrix_to_quat_xyzw(R_wc)])
 
 
+def camera_to_world(points_cam: np.ndarray, t_world_cam: np.ndarray) -> np.ndarray:
+    """Camera-frame points (N, 3) -> world-frame points (N, 3) float64, metres.
+
+    t_world_cam: (7,) tx ty tz qx qy qz qw. Equals scipy's
+    ``Rotation.from_quat(q).apply(points) + t`` bit for bit (tested).
+    """
+    pose = np.asarray(t_world_cam, dtype=np.float64).reshape(7)
+    pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    return pts @ quat_xyzw_to_matrix(pose[3:7]).T + pose[:3]
+
+
+def world_to_camera(points_world: np.ndarray, t_world_cam: np.ndarray) -> np.ndarray:
+    """World-frame points (N, 3) -> points (N, 3) float64 in the frame of the camera
+    whose TUM pose is ``t_world_cam``."""
+    pose = np.asarray(t_world_cam, dtype=np.float64).reshape(7)
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    return (pts - pose[:3]) @ quat_xyzw_to_matrix(pose[3:7])
+
+
 def relative_rotation(t_world_m: np.ndarray, t_world_q: np.ndarray) -> np.ndarray:
     """R_q_m (X_q = R_q_m X_m + t) from the two TUM poses."""
     return quat_xyzw_to_matrix(t_world_q[3:7]).T @ quat_xyzw_to_matrix(t_world_m[3:7])
 
 
-def pose_errors(est_t_world_cam: np.ndarray, gt_t_world_cam: np.ndarray) -> tuple[float, float]:
-    """Translation error (m) and rotation error (deg) between two TUM poses."""
+def pose_errors(est_t_world_cam: np.ndarray, gt_t_world_cam: np.ndarray):
+    """Translation error (m) and rotation error (deg) between TUM poses.
+
+    Inputs (7,) give two floats; (N, 7) give two (N,) arrays. Translation: distance
+    of the camera centres, no alignment; rotation: ``quat_angles_deg``. A row with a
+    NaN (no estimate, or no ground truth) gives NaN errors.
+    """
     est = np.asarray(est_t_world_cam, dtype=np.float64)
     gt = np.asarray(gt_t_world_cam, dtype=np.float64)
-    return float(np.linalg.norm(est[:3] - gt[:3])), quat_angle_deg(est[3:7], gt[3:7])
+    if est.shape != gt.shape or est.shape[-1:] != (7,):
+        raise ValueError(f"pose arrays must be (..., 7) of one shape: {est.shape} vs "
+                         f"{gt.shape}")
+    trans = np.linalg.norm(est[..., :3] - gt[..., :3], axis=-1)
+    rot = quat_angles_deg(est[..., 3:7], gt[..., 3:7])
+    if est.ndim == 1:
+        return float(trans), float(rot)
+    return trans, rot
 
 
 # ---------------------------------------------------------------------------- PnP
@@ -185,6 +267,136 @@ def solve_pnp(
     return PnPResult(R, t, inl, float(np.sqrt(np.mean(err**2))))
 
 
+def _skew(X: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices [X]_x of the rows of X (N, 3)."""
+    S = np.zeros((len(X), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -X[:, 2], X[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = X[:, 2], -X[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -X[:, 1], X[:, 0]
+    return S
+
+
+@dataclass
+class RefinedPose:
+    """A refined cam_from_world pose, its inlier mask and its uncertainty.
+
+    ``cov`` (6, 6): covariance of the left perturbation (rotation vector rad, then
+    translation m, both of the camera-from-world transform) from the inliers'
+    information matrix, scaled by their reduced chi-square (so that it reflects the
+    observed scatter); ``position_std_m``: the largest standard deviation of the camera
+    centre along any direction.
+    """
+
+    R_cam_world: np.ndarray
+    t_cam_world: np.ndarray
+    inliers: np.ndarray
+    cov: np.ndarray
+
+    @property
+    def position_std_m(self) -> float:
+        # camera centre C = -R^T t; dC = R^T([t]_x w - v) for the perturbation (w, v)
+        J = self.R_cam_world.T @ np.hstack([_skew(self.t_cam_world[None])[0],
+                                            -np.eye(3)])
+        c = J @ self.cov @ J.T
+        return float(np.sqrt(max(np.linalg.eigvalsh(c).max(), 0.0)))
+
+
+def refine_pose(
+    points_world: np.ndarray, points_px: np.ndarray, K: np.ndarray, R_cam_world: np.ndarray,
+    t_cam_world: np.ndarray, *, sigma_px: np.ndarray | float = 1.0, chi2: float = 5.991,
+    weights: np.ndarray | float = 1.0, rounds: int = 4, iterations: int = 4,
+) -> RefinedPose:
+    """Robust Gauss-Newton refinement of a cam_from_world pose (ORB-SLAM's pose
+    optimisation): residuals scaled by ``sigma_px`` per point (the keypoint's
+    pyramid scale), a Huber kernel at sqrt(chi2), and ``rounds`` rounds that each
+    re-classify points as inliers (squared scaled residual <= chi2) and refine on
+    them. Points behind the camera are outliers. ``weights`` (per point) scale each
+    point's share of the cost (e.g. 1/n for n observations of one keypoint).
+
+    points_world (N, 3) metres, points_px (N, 2) undistorted pixels. Returns the
+    pose and inlier mask (N,) bool of the last round (``RefinedPose``).
+    """
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    uv = np.asarray(points_px, np.float64).reshape(-1, 2)
+    sig = np.broadcast_to(np.asarray(sigma_px, np.float64), (len(X),))
+    wts = np.broadcast_to(np.asarray(weights, np.float64), (len(X),))
+    R = np.asarray(R_cam_world, np.float64).copy()
+    t = np.asarray(t_cam_world, np.float64).reshape(3).copy()
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    delta = np.sqrt(chi2)
+    inl = np.ones(len(X), bool)
+
+    def jacobian(Xu: np.ndarray, su: np.ndarray) -> np.ndarray:
+        """(2n, 6) d(residual / sigma) / d(w, v) at camera-frame points Xu, for the left
+        perturbation X_cam' = exp(w) X_cam + v."""
+        x, y, iz = Xu[:, 0], Xu[:, 1], 1.0 / Xu[:, 2]
+        xz, yz = x * iz, y * iz
+        J = np.empty((len(Xu), 2, 6))
+        J[:, 0, 0] = -fx * xz * yz
+        J[:, 0, 1] = fx * (1.0 + xz * xz)
+        J[:, 0, 2] = -fx * yz
+        J[:, 0, 3] = fx * iz
+        J[:, 0, 4] = 0.0
+        J[:, 0, 5] = -fx * xz * iz
+        J[:, 1, 0] = -fy * (1.0 + yz * yz)
+        J[:, 1, 1] = fy * xz * yz
+        J[:, 1, 2] = fy * xz
+        J[:, 1, 3] = 0.0
+        J[:, 1, 4] = fy * iz
+        J[:, 1, 5] = -fy * yz * iz
+        J /= su[:, None, None]
+        return J.reshape(-1, 6)
+
+    def residuals(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Xc = X @ R.T + t
+        z = Xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.stack([fx * Xc[:, 0] / z + cx - uv[:, 0],
+                          fy * Xc[:, 1] / z + cy - uv[:, 1]], axis=1) / sig[:, None]
+        r[~(z > 1e-6)] = np.inf
+        return Xc, r
+
+    for _ in range(rounds):
+        for _ in range(iterations):
+            Xc, r = residuals(R, t)
+            use = inl & np.isfinite(r).all(axis=1)
+            if use.sum() < 4:
+                break
+            Xu, ru, su = Xc[use], r[use], sig[use]
+            J = jacobian(Xu, su)
+            e = np.linalg.norm(ru, axis=1)
+            w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[use]
+            wr = np.repeat(w, 2)
+            H = J.T @ (J * wr[:, None])
+            g = J.T @ (wr * ru.reshape(-1))
+            try:
+                step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                break
+            dR = cv2.Rodrigues(step[:3])[0]
+            R = dR @ R
+            t = dR @ t + step[3:]
+            if np.abs(step).max() < 1e-7:  # (0.1 urad, 0.1 um)
+                break
+        _, r = residuals(R, t)
+        with np.errstate(invalid="ignore"):
+            inl = (r ** 2).sum(axis=1) <= chi2
+        if inl.sum() < 4:
+            break
+    cov = np.full((6, 6), np.inf)
+    if inl.sum() >= 4:
+        Xc, r = residuals(R, t)
+        J = jacobian(Xc[inl], sig[inl])
+        wi = np.repeat(wts[inl], 2)
+        dof = max(2 * float(wts[inl].sum()) - 6, 1.0)
+        try:
+            cov = np.linalg.inv(J.T @ (J * wi[:, None])) * float(
+                (wts[inl] * (r[inl] ** 2).sum(axis=1)).sum()) / dof
+        except np.linalg.LinAlgError:
+            pass
+    return RefinedPose(R, t, inl, cov)
+
+
 # ------------------------------------------------------------- homography / essential
 
 
@@ -213,17 +425,33 @@ def _normalized(points_px: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(p[:, 0] - K[0, 2]) / K[0, 0], (p[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
 
 
+def _cheirality_support(R: np.ndarray, t: np.ndarray, before: np.ndarray,
+                        after: np.ndarray) -> int:
+    """How many normalized correspondences triangulate in front of both cameras
+    (P1 = [I|0], P2 = [R|t])."""
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([R, t.reshape(3, 1)])
+    X = cv2.triangulatePoints(P1, P2, before.T, after.T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = X[:3] / X[3]
+        z1 = X[2]
+        z2 = (R @ X + t.reshape(3, 1))[2]
+    return int(np.count_nonzero((z1 > 0) & (z2 > 0)))
+
+
 def homography_pose(
     points_m_px: np.ndarray, points_q_px: np.ndarray, K_m: np.ndarray, K_q: np.ndarray, *,
-    ransac_px: float = 3.0, reference_R: np.ndarray | None = None,
+    ransac_px: float = 3.0,
 ) -> RelativePose | None:
     """Relative rotation from a RANSAC homography (map view -> query), decomposed.
 
-    H maps map-view pixels to query pixels. The decompositions are filtered by
-    visibility (cv2.filterHomographyDecompByVisibleRefpoints: the inlier points
-    lie in front of both cameras). Of what remains, the solution closest to
-    ``reference_R`` (e.g. the essential-matrix rotation) is kept, or, without
-    one, the one whose plane normal is most frontal.
+    H maps map-view pixels to query pixels, fitted with its own RANSAC on the given
+    correspondences (the best view's ratio-tested matches). Of the (up to four)
+    decompositions, the ones under which the inliers lie in front of both cameras
+    (cv2.filterHomographyDecompByVisibleRefpoints) are kept; of those, the one whose
+    inliers triangulate in front of both cameras most often is chosen, ties going to
+    the plane normal that faces the camera most directly. Nothing but the
+    homography's own evidence decides.
     """
     pm = np.asarray(points_m_px, np.float64).reshape(-1, 2)
     pq = np.asarray(points_q_px, np.float64).reshape(-1, 2)
@@ -235,19 +463,23 @@ def homography_pose(
     inl = mask.reshape(-1).astype(bool)
     H_n = np.linalg.inv(K_q) @ H @ K_m
     n_sol, Rs, ts, normals = cv2.decomposeHomographyMat(H_n, np.eye(3))
-    before = _normalized(pm[inl], K_m).reshape(-1, 1, 2)
-    after = _normalized(pq[inl], K_q).reshape(-1, 1, 2)
+    before = _normalized(pm[inl], K_m)
+    after = _normalized(pq[inl], K_q)
     keep = list(range(n_sol))
     try:
-        good = cv2.filterHomographyDecompByVisibleRefpoints(Rs, normals, before, after)
+        good = cv2.filterHomographyDecompByVisibleRefpoints(
+            Rs, normals, before.reshape(-1, 1, 2), after.reshape(-1, 1, 2))
         if good is not None and len(good):
             keep = [int(i) for i in np.asarray(good).reshape(-1)]
     except cv2.error:
         pass
-    if reference_R is not None:
-        best = min(keep, key=lambda i: rotation_error_deg(Rs[i], reference_R))
-    else:
-        best = max(keep, key=lambda i: abs(float(normals[i].reshape(3)[2])))
+
+    def evidence(i: int) -> tuple[int, float]:
+        support = _cheirality_support(np.asarray(Rs[i]), np.asarray(ts[i]).reshape(3),
+                                      before, after)
+        return support, abs(float(normals[i].reshape(3)[2]))
+
+    best = max(keep, key=evidence)
     t = ts[best].reshape(3)
     norm = np.linalg.norm(t)
     return RelativePose(

@@ -23,10 +23,17 @@ Definitions (the README copies them)
 * **False accept** (``false_accept_mask``): a localized query whose pose is off
   by more than 0.25 m or more than 10 degrees. Every negative (an image of
   another scene) that is localized at all is a false accept too.
-* **Recall@1** (``retrieval_hits``): a query is a hit when the ground-truth pose
-  of its best map view (the view the pose was verified against) lies within
-  0.5 m and 30 degrees of the query's ground-truth pose. Queries without a best
-  view are misses. Recall@1 = hits / queries.
+* **Accepted worse than 5 cm / 5 deg** (``false_accept_mask`` with 0.05 m / 5 deg):
+  localized queries off by more than 5 cm or 5 degrees, counted beside the false
+  accepts.
+* **View overlap** of a mapped view for a query: the fraction of the query's valid
+  depth points (back-projected with the query's ground-truth pose) that lie in front
+  of the mapped view's camera and inside its image (its ground-truth pose, the map's
+  camera). ``reloc.evaluate.view_overlaps`` computes it.
+* **Recall@1** (``overlap_hits``): a query is a hit when its best map view (the view
+  the pose was verified against) has a view overlap of at least 0.3 with it. Queries
+  without a best view or without depth are misses. Recall@1 = hits / queries. The
+  *ceiling* counts the queries that have some mapped view with overlap >= 0.3.
 * **theta** (the seed paper's angle): the ground-truth rotation angle between the
   query and its best map view, from their ground-truth quaternions.
 * **Homography / essential rotation error**: the angle between the relative
@@ -59,8 +66,9 @@ WITHIN_THRESHOLDS: tuple[tuple[str, float, float], ...] = (
 )
 FALSE_ACCEPT_M = 0.25
 FALSE_ACCEPT_DEG = 10.0
-RECALL_M = 0.5
-RECALL_DEG = 30.0
+WORSE_M = 0.05
+WORSE_DEG = 5.0
+RECALL_OVERLAP = 0.3
 STAGES = ("extract", "retrieve", "match", "verify", "pose")
 
 
@@ -73,48 +81,6 @@ def as_float(values: Iterable[Any] | np.ndarray) -> np.ndarray:
 
 def _none_if_nan(x: float) -> float | None:
     return None if not np.isfinite(x) else float(x)
-
-
-# ---------------------------------------------------------------------- pose errors
-
-
-def quat_angles_deg(q1_xyzw: np.ndarray, q2_xyzw: np.ndarray) -> np.ndarray:
-    """Angles (N,) in degrees between orientations given as (N, 4) xyzw quaternions.
-
-    theta = 2 atan2(|vec(q3)|, |w3|) with q3 = q1 * conj(q2) (both normalised first),
-    the vectorised twin of ``reloc.geometry.quat_angle_deg``: sign-invariant and
-    in [0, 180]. Rows with a NaN (or a zero quaternion) give NaN.
-    """
-    q1 = np.asarray(q1_xyzw, dtype=np.float64).reshape(-1, 4)
-    q2 = np.asarray(q2_xyzw, dtype=np.float64).reshape(-1, 4)
-    if q1.shape != q2.shape:
-        raise ValueError(f"quaternion arrays differ in shape: {q1.shape} vs {q2.shape}")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        q1 = q1 / np.linalg.norm(q1, axis=1, keepdims=True)
-        q2 = q2 / np.linalg.norm(q2, axis=1, keepdims=True)
-    x1, y1, z1, w1 = q1.T
-    x2, y2, z2, w2 = -q2[:, 0], -q2[:, 1], -q2[:, 2], q2[:, 3]  # conj(q2)
-    w3 = w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2
-    x3 = w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2
-    y3 = w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2
-    z3 = w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2
-    vec = np.sqrt(x3 * x3 + y3 * y3 + z3 * z3)
-    return np.degrees(2.0 * np.arctan2(vec, np.abs(w3)))
-
-
-def pose_errors(est_tum: np.ndarray, gt_tum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Translation errors (N,) in metres and rotation errors (N,) in degrees.
-
-    est_tum, gt_tum: (N, 7) rows ``tx ty tz qx qy qz qw`` (t_world_cam). A row with a
-    NaN (no estimate, or no ground truth) gives NaN errors.
-    """
-    est = np.asarray(est_tum, dtype=np.float64).reshape(-1, 7)
-    gt = np.asarray(gt_tum, dtype=np.float64).reshape(-1, 7)
-    if est.shape != gt.shape:
-        raise ValueError(f"pose arrays differ in shape: {est.shape} vs {gt.shape}")
-    trans = np.linalg.norm(est[:, :3] - gt[:, :3], axis=1)
-    rot = quat_angles_deg(est[:, 3:7], gt[:, 3:7])
-    return trans, rot
 
 
 # ----------------------------------------------------------------------- statistics
@@ -202,15 +168,10 @@ def false_accept_mask(
         return loc & ((t > max_m) | (r > max_deg))
 
 
-def retrieval_hits(
-    query_gt_tum: np.ndarray, best_view_gt_tum: np.ndarray,
-    max_m: float = RECALL_M, max_deg: float = RECALL_DEG,
-) -> np.ndarray:
-    """(N,) bool: the best view's ground-truth pose is within max_m and max_deg of the
-    query's. Rows of ``best_view_gt_tum`` that are NaN (no best view) are misses."""
-    t, r = pose_errors(best_view_gt_tum, query_gt_tum)
+def overlap_hits(overlap: np.ndarray, min_overlap: float = RECALL_OVERLAP) -> np.ndarray:
+    """(N,) bool: view overlap >= ``min_overlap`` (NaN, i.e. unknown, is a miss)."""
     with np.errstate(invalid="ignore"):
-        return (t <= max_m) & (r <= max_deg)
+        return as_float(overlap) >= min_overlap
 
 
 def distance_errors(distance_m: np.ndarray, reference_m: np.ndarray) -> np.ndarray:
@@ -229,6 +190,9 @@ def summarize_queries(
     rot_err_deg: np.ndarray,
     recall_hit: np.ndarray,
     timings_ms: Sequence[Mapping[str, float]],
+    max_overlap: np.ndarray | None = None,
+    best_view_overlap: np.ndarray | None = None,
+    nearest_view_m: np.ndarray | None = None,
     theta_deg: np.ndarray | None = None,
     homography_rot_err_deg: np.ndarray | None = None,
     essential_rot_err_deg: np.ndarray | None = None,
@@ -241,8 +205,11 @@ def summarize_queries(
     are summarised over the localized queries only (entries of the others are
     ignored); ``within`` and ``recall_at_1`` divide by all queries; latency and
     stage times are over all queries. ``distance_err_m`` is signed; its statistics
-    are of the absolute value. ``negatives_localized`` (one bool per negative
-    image) or None when no negatives were given.
+    are of the absolute value. ``max_overlap`` / ``best_view_overlap`` (view overlap
+    of the most-overlapping mapped view and of the best view, NaN without depth) and
+    ``nearest_view_m`` (distance to the nearest mapped view) describe how hard the
+    queries were; their statistics are over all queries. ``negatives_localized`` (one
+    bool per negative image) or None when no negatives were given.
     """
     loc = np.asarray(localized, dtype=bool).reshape(-1)
     n = len(loc)
@@ -264,7 +231,16 @@ def summarize_queries(
     t_loc = np.where(loc, t, np.nan)
     r_loc = np.where(loc, r, np.nan)
     fa = false_accept_mask(loc, t, r)
+    worse = false_accept_mask(loc, t, r, WORSE_M, WORSE_DEG)
     n_loc = int(loc.sum())
+
+    def over_all(a: np.ndarray | None) -> np.ndarray:
+        v = np.full(n, np.nan) if a is None else as_float(a)
+        if len(v) != n:
+            raise ValueError("per-query arrays differ in length")
+        return v
+
+    ov_max, ov_best = over_all(max_overlap), over_all(best_view_overlap)
     negatives = None
     n_neg_accepted = 0
     if negatives_localized is not None:
@@ -278,8 +254,17 @@ def summarize_queries(
         "n_no_match": n - n_loc,
         "n_false_accepts": int(fa.sum()) + n_neg_accepted,
         "n_false_accepts_queries": int(fa.sum()),
+        "n_accepted_worse_5cm_5deg": int(worse.sum()),
         "localized_rate": fraction(n_loc, n),
         "recall_at_1": fraction(int(hits.sum()), n),
+        "overlap": {
+            "min_overlap": RECALL_OVERLAP,
+            "n_with_depth": int(np.isfinite(ov_max).sum()),
+            "n_with_overlapping_view": int(overlap_hits(ov_max).sum()),
+            "max_view": error_stats(ov_max),
+            "best_view": error_stats(ov_best),
+        },
+        "nearest_view_m": error_stats(over_all(nearest_view_m)),
         "trans_err_m": error_stats(t_loc),
         "rot_err_deg": error_stats(r_loc),
         "within": within_fractions(t_loc, r_loc),
