@@ -4,6 +4,19 @@ Keypoints are returned as a float32 array (N, 6) with columns
 ``x y size angle octave response`` (``KEYPOINT_COLUMNS``); x, y are raw
 (distorted) pixel coordinates in OpenCV's convention (0, 0 = centre of the
 top-left pixel). Descriptors are (N, 32) uint8 (256-bit rBRIEF).
+
+Two detectors (``OrbConfig.detector``), both with OpenCV's rBRIEF descriptors:
+
+* ``grid`` (default for new maps), ORB-SLAM's extractor: per pyramid level its share of
+  ``n_features`` (geometric in the scale, as OpenCV's), FAST corners at
+  ``fast_threshold`` and, in 30-pixel cells where there is none, at
+  ``min_fast_threshold``; the level's corners are spread over a grid of about as many
+  cells as the level's share, taking the strongest corner of every cell first, then
+  the second strongest, and so on. Orientation by intensity centroid, descriptors
+  from ``cv2.ORB.compute``. Keypoints cover blurred and low-texture images instead of
+  clustering on the few strong corners.
+* ``opencv``: ``cv2.ORB.detectAndCompute`` (the best ``n_features`` by Harris score);
+  maps written before the grid detector existed have it.
 """
 
 from __future__ import annotations
@@ -18,6 +31,8 @@ import numpy as np
 
 KEYPOINT_COLUMNS = ("x", "y", "size", "angle", "octave", "response")
 DESCRIPTOR_BYTES = 32
+DETECTORS = ("grid", "opencv")
+FALLBACK_CELL_PX = 30  # grid: cells where FAST falls back to min_fast_threshold
 
 
 @dataclass(frozen=True)
@@ -33,6 +48,8 @@ class OrbConfig:
     score_type: str = "harris"  # "harris" or "fast" keypoint ranking
     patch_size: int = 31  # size of the oriented BRIEF patch
     fast_threshold: int = 20  # FAST intensity threshold
+    detector: str = "grid"  # "grid" (ORB-SLAM's spread) or "opencv" (cv2.ORB as is)
+    min_fast_threshold: int = 7  # grid: FAST threshold in cells without a corner
 
     def __post_init__(self) -> None:
         if self.n_features < 1:
@@ -45,19 +62,30 @@ class OrbConfig:
             raise ValueError("score_type must be 'harris' or 'fast'")
         if self.wta_k != 2:
             raise ValueError("only wta_k=2 (Hamming-comparable descriptors) is supported")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {', '.join(DETECTORS)}")
+        if not 1 <= self.min_fast_threshold <= self.fast_threshold:
+            raise ValueError("min_fast_threshold must lie in [1, fast_threshold]")
 
     @property
     def name(self) -> str:
-        """Short tag, e.g. ``orb-n1000-l8``."""
-        return f"orb-n{self.n_features}-l{self.n_levels}"
+        """Short tag, e.g. ``orb-n1000-l8-grid``."""
+        return f"orb-n{self.n_features}-l{self.n_levels}-{self.detector}"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> OrbConfig:
+        """The config stored in a map; one stored before ``detector`` existed is
+        ``opencv`` (so that queries extract as its frames were)."""
         known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        values = {k: v for k, v in d.items() if k in known}
+        values.setdefault("detector", "opencv")
+        if values["detector"] == "opencv":
+            values.setdefault("min_fast_threshold", min(7, int(values.get("fast_threshold",
+                                                                           20))))
+        return cls(**values)
 
     def create(self) -> cv2.ORB:
         return cv2.ORB_create(
@@ -103,10 +131,137 @@ def extract(image: np.ndarray, config: OrbConfig | None = None) -> tuple[np.ndar
     """
     config = config or OrbConfig()
     gray = to_gray(image)
-    kps, desc = _detector(config).detectAndCompute(gray, None)
+    if config.detector == "grid":
+        kps = _grid_keypoints(gray, config)
+        kps, desc = _detector(config).compute(gray, kps) if kps else ((), None)
+    else:
+        kps, desc = _detector(config).detectAndCompute(gray, None)
     if desc is None or len(kps) == 0:
         return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
     arr = np.array(
         [(k.pt[0], k.pt[1], k.size, k.angle, k.octave, k.response) for k in kps], dtype=np.float32
     )
     return arr, np.ascontiguousarray(desc, dtype=np.uint8)
+
+
+def level_shares(config: OrbConfig) -> np.ndarray:
+    """Features wanted per pyramid level (n_levels,) int: geometric in the scale, like
+    OpenCV's ORB and ORB-SLAM, the rest on the top level."""
+    f = 1.0 / config.scale_factor
+    n = config.n_features
+    first = n * (1 - f) / (1 - f ** config.n_levels) if f != 1 else n / config.n_levels
+    shares = np.round(first * f ** np.arange(config.n_levels)).astype(np.int64)
+    shares[-1] = max(0, n - int(shares[:-1].sum()))
+    return shares
+
+
+def _fast(level: np.ndarray, threshold: int, mask: np.ndarray | None = None
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """FAST corners (x, y) (K, 2) float32 and scores (K,) of a level image."""
+    kps = _fast_detector(threshold).detect(level, mask)
+    if not kps:
+        return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+    return (np.asarray(cv2.KeyPoint_convert(kps), np.float32).reshape(-1, 2),
+            np.array([k.response for k in kps], np.float32))
+
+
+def _fast_detector(threshold: int) -> cv2.FastFeatureDetector:
+    cache = getattr(_local, "fast", None)
+    if cache is None:
+        cache = _local.fast = {}
+    det = cache.get(threshold)
+    if det is None:
+        det = cache[threshold] = cv2.FastFeatureDetector_create(threshold, True)
+    return det
+
+
+def _spread(pts: np.ndarray, score: np.ndarray, n: int, width: int, height: int) -> np.ndarray:
+    """Indices of ``n`` corners spread over the image: the strongest of every cell of a
+    grid of about ``n`` cells first, then the second strongest of every cell, ..."""
+    if len(pts) <= n:
+        return np.arange(len(pts))
+    cell = max(4.0, float(np.sqrt(width * height / max(n, 1))))
+    nx = int(np.ceil(width / cell))
+    cid = (np.minimum((pts[:, 1] / cell).astype(np.int64), int(np.ceil(height / cell)) - 1)
+           * nx + np.minimum((pts[:, 0] / cell).astype(np.int64), nx - 1))
+    order = np.lexsort((-score, cid))
+    counts = np.bincount(cid[order])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(len(order)) - np.repeat(starts[counts > 0], counts[counts > 0])
+    pick = order[np.lexsort((-score[order], rank))[:n]]
+    return np.sort(pick)
+
+
+_CIRCLE: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _circle(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets (u, v) of the pixels of a disc and its flat index mask."""
+    if radius not in _CIRCLE:
+        v, u = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+        inside = u * u + v * v <= radius * radius + radius  # OpenCV's umax disc
+        _CIRCLE[radius] = (u[inside].astype(np.float64), v[inside].astype(np.float64),
+                           np.flatnonzero(inside.ravel()))
+    return _CIRCLE[radius]
+
+
+def _ic_angles(level: np.ndarray, pts: np.ndarray, radius: int) -> np.ndarray:
+    """Orientation (degrees, [0, 360)) of corners by the intensity centroid of a disc."""
+    u, v, flat = _circle(radius)
+    pad = np.pad(level, radius, mode="reflect")
+    windows = np.lib.stride_tricks.sliding_window_view(pad, (2 * radius + 1,) * 2)
+    xi = np.rint(pts[:, 0]).astype(np.int64)
+    yi = np.rint(pts[:, 1]).astype(np.int64)
+    patches = windows[yi, xi].reshape(len(pts), -1)[:, flat].astype(np.float32)
+    uv = np.stack([u, v], axis=1).astype(np.float32)
+    m = patches @ uv
+    return np.mod(np.degrees(np.arctan2(m[:, 1], m[:, 0])), 360.0)
+
+
+def _grid_keypoints(gray: np.ndarray, config: OrbConfig) -> list[cv2.KeyPoint]:
+    """The ``grid`` detector's keypoints (level-0 coordinates, octave = level)."""
+    h0, w0 = gray.shape[:2]
+    border = max(config.edge_threshold, config.patch_size // 2 + 1)
+    shares = level_shares(config)
+    c = FALLBACK_CELL_PX
+    out: list[cv2.KeyPoint] = []
+    level = gray
+    for lev in range(config.n_levels):
+        scale = config.scale_factor ** lev
+        if lev > 0:
+            size = (int(round(w0 / scale)), int(round(h0 / scale)))
+            level = cv2.resize(gray, size, interpolation=cv2.INTER_LINEAR)
+        h, w = level.shape[:2]
+        if w <= 2 * border or h <= 2 * border or shares[lev] == 0:
+            continue
+        # FAST where the descriptor patch fits (3 more pixels for FAST's own circle)
+        x0, y0 = border - 3, border - 3
+        inner = level[y0:h - y0, x0:w - x0]
+        pts, score = _fast(inner, config.fast_threshold)
+        # cells without a corner at the strong threshold get one more try at the weak one
+        ny, nx = -(-inner.shape[0] // c), -(-inner.shape[1] // c)
+        found = np.zeros((ny, nx), bool)
+        found[(pts[:, 1] // c).astype(np.int64), (pts[:, 0] // c).astype(np.int64)] = True
+        if not found.all() and config.min_fast_threshold < config.fast_threshold:
+            mask = np.repeat(np.repeat((~found).astype(np.uint8) * 255, c, 0), c, 1)
+            weak_pts, weak_score = _fast(inner, config.min_fast_threshold,
+                                         np.ascontiguousarray(mask[:inner.shape[0],
+                                                                   :inner.shape[1]]))
+            pts = np.concatenate([pts, weak_pts])
+            score = np.concatenate([score, weak_score])
+        pts = pts + np.float32(x0)
+        keep = ((pts[:, 0] >= border) & (pts[:, 0] < w - border)
+                & (pts[:, 1] >= border) & (pts[:, 1] < h - border))
+        pts, score = pts[keep], score[keep]
+        if len(pts) == 0:
+            continue
+        pick = _spread(pts, score, int(shares[lev]), w, h)
+        pts, score = pts[pick], score[pick]
+        angles = _ic_angles(level, pts, config.patch_size // 2)
+        kps = cv2.KeyPoint_convert(pts * np.float32(scale), config.patch_size * scale,
+                                   0.0, lev)
+        for k, a, r in zip(kps, angles.tolist(), score.tolist(), strict=True):
+            k.angle = a
+            k.response = r
+        out.extend(kps)
+    return out
