@@ -1,15 +1,22 @@
 """The query pipeline: one image in, a ``Localization`` out.
 
-Steps (timings in ``Localization.timings_ms``):
+``Localizer.localize`` is a short sequence of stages, each a method with its own
+inputs and outputs (timings in ``Localization.timings_ms``):
 
 1. extract   ORB with the map's settings; keypoints undistorted with the query camera.
-2. retrieve  top-K candidate map frames by ratio-tested descriptor votes (``reloc.matching``).
-3. match     per candidate, the ratio-tested (optionally mutual) matches with a valid 3D point.
-4. verify    per candidate with >= ``min_matches`` matches: PnP + RANSAC on the map's world
-             points, LM refinement on the inliers. The best view has the most inliers.
-5. pose      the accepted pose is refined once more on the matches of all candidates
-             that agree with it; homography and essential-matrix relative rotations to
-             the best view; distance to the scene.
+2. retrieve  top-K candidate map frames by ratio-tested votes (``reloc.matching``).
+3. match     per candidate, in vote order: its full ratio-tested matches with a 3D point.
+4. verify    PnP + RANSAC on the candidate's matches gives a pose hypothesis; with at
+             least ``min_hypothesis_inliers`` inliers it is verified against the local
+             map (``reloc.localmap``: the 3D points of the mapped views near the
+             hypothesis projected into the query, matched, the pose refined), unless it
+             lies within 5 cm and 3 degrees of a pose verified before. The pose with most
+             distinct query keypoints as inliers wins (its candidate is the best view);
+             it is accepted with at least ``min_inliers``. A pose with ``stop_inliers``
+             ends the loop early.
+5. pose      relative rotation to the best view from a homography and from the essential
+             matrix (each on the best view's ratio-tested matches, each with its own
+             RANSAC); distance to the scene.
 
 "No match" is an answer with a ``reason``: too few features, too few matches,
 too few inliers, or (when ``min_match_ratio`` is set) the seed paper's rule that
@@ -26,12 +33,13 @@ from typing import Any
 
 import numpy as np
 
+from reloc import localmap
 from reloc.camera import Camera
 from reloc.features import extract
 from reloc.geometry import (
-    PnPResult,
     RelativePose,
     axis_angle,
+    cam_from_world_to_tum,
     essential_pose,
     homography_pose,
     pose_errors,
@@ -40,16 +48,19 @@ from reloc.geometry import (
     reprojection_errors_px,
     rotation_error_deg,
     solve_pnp,
+    world_to_camera,
 )
 from reloc.images import sample_depth_m
+from reloc.localmap import LocalMapResult, QueryFeatures
 from reloc.mapdb import MapData
 from reloc.matching import Candidate, RetrievalMode, Retriever
+from reloc.metrics import STAGES
 
 logger = logging.getLogger(__name__)
 
 STATUS_LOCALIZED = "localized"
 STATUS_NO_MATCH = "no_match"
-MAX_TWO_VIEW_POINTS = 300  # correspondences used for the homography and essential matrix
+MAX_TWO_VIEW_POINTS = 500  # correspondences used for the homography and essential matrix
 
 
 @dataclass(frozen=True)
@@ -63,22 +74,34 @@ class LocalizeConfig:
     knn: int = 8  # neighbours per query descriptor in index retrieval
     min_keypoints: int = 20  # fewer query keypoints -> no match ("too few features")
     min_matches: int = 15  # matches a candidate needs to be verified
-    min_inliers: int = 50  # PnP inliers (after refinement) to accept a pose
+    min_hypothesis_inliers: int = 12  # PnP inliers a candidate's pose needs to be verified
+    min_inliers: int = 50  # distinct query keypoints, inliers of the final pose, to accept
+    stop_inliers: int = 100  # a pose with this many inliers ends the candidate loop
     min_match_ratio: float = 0.0  # seed paper's rule; 0 disables it
-    pnp_ransac_px: float = 3.0  # PnP RANSAC / inlier threshold in pixels
+    pnp_ransac_px: float = 3.0  # PnP RANSAC / inlier threshold in pixels (pyramid level 0)
     pnp_iterations: int = 300
     homography_ransac_px: float = 3.0
     essential_ransac_px: float = 1.0
     retrieval: str = "index"  # "index" or "exact"
-    pool_candidates: bool = True  # final refinement on all agreeing candidates' matches
+    hypothesis_max_depth_m: float = 4.0  # farther map points form no hypothesis (depth noise)
+    local_map: bool = True  # verify against the mapped views near the pose (else one view)
+    local_map_frames: int = 6  # mapped views projected into the query
+    search_radii_px: tuple[float, ...] = (10.0, 3.0)  # projection search windows, in turn
 
     def __post_init__(self) -> None:
         if not 0.0 < self.ratio <= 1.0:
             raise ValueError("ratio must lie in (0, 1]")
         if self.top_k < 1 or self.min_inliers < 4 or self.min_matches < 4:
             raise ValueError("top_k >= 1, min_matches >= 4 and min_inliers >= 4 are required")
+        if not self.hypothesis_max_depth_m > 0:
+            raise ValueError("hypothesis_max_depth_m must be > 0 (inf for no limit)")
+        if self.min_hypothesis_inliers < 4:
+            raise ValueError("min_hypothesis_inliers must be >= 4")
         if not 0.0 <= self.min_match_ratio <= 1.0:
             raise ValueError("min_match_ratio must lie in [0, 1]")
+        if self.local_map_frames < 1 or not self.search_radii_px or \
+                min(self.search_radii_px) <= 0:
+            raise ValueError("local_map_frames >= 1 and positive search radii are required")
         RetrievalMode(self.retrieval)
 
 
@@ -104,13 +127,17 @@ class Localization:
     best_frame: int | None = None  # mapped-frame number
     best_frame_info: dict[str, Any] | None = None
     n_keypoints: int = 0
-    n_matches: int = 0
-    n_inliers: int = 0  # of the final pose, over the matches of all agreeing candidates
-    n_inliers_best_view: int = 0  # PnP inliers among the best view's matches alone
-    match_ratio: float = 0.0
-    n_candidates: int = 0
+    n_matches: int = 0  # ratio-tested matches of the best view
+    n_inliers: int = 0  # distinct query keypoints, inliers of the final pose: decides acceptance
+    n_inliers_best_view: int = 0  # PnP inliers of the hypothesis among the best view's matches
+    match_ratio: float = 0.0  # n_matches / n_keypoints
+    n_candidates: int = 0  # candidate views retrieved
+    n_verified: int = 0  # candidates whose matches were checked geometrically
+    n_local_frames: int = 0  # mapped views whose points the final pose was verified on
+    accepted_by: str = ""  # "local_map" or "best_view": which inlier count decided
     t_world_cam: np.ndarray | None = None
     reproj_rmse_px: float | None = None
+    position_std_m: float | None = None  # 1-sigma uncertainty of the camera centre (worst axis)
     homography: RelativePose | None = None
     essential: RelativePose | None = None
     pnp_relative_R: np.ndarray | None = None  # R_q_m from the PnP pose and the map pose
@@ -152,6 +179,7 @@ class Localization:
                 "t_world_cam": self.t_world_cam[:3].tolist(),
                 "quat_world_cam_xyzw": self.t_world_cam[3:].tolist(),
                 "reproj_rmse_px": self.reproj_rmse_px,
+                "position_std_m": self.position_std_m,
                 "relative_rotation_deg": (None if self.pnp_relative_R is None else
                                           axis_angle(self.pnp_relative_R)[1]),
             }
@@ -166,6 +194,10 @@ class Localization:
             "n_inliers": self.n_inliers,
             "n_inliers_best_view": self.n_inliers_best_view,
             "match_ratio": self.match_ratio,
+            "n_candidates": self.n_candidates,
+            "n_verified": self.n_verified,
+            "n_local_frames": self.n_local_frames,
+            "accepted_by": self.accepted_by or None,
             "homography": rel(self.homography, True),
             "essential": rel(self.essential, False),
             "homography_vs_essential_deg": disagree,
@@ -176,6 +208,32 @@ class Localization:
             "gt": self.gt,
             "timings_ms": self.timings_ms,
         }
+
+
+@dataclass
+class _Verified:
+    """One candidate view after geometric verification."""
+
+    cand: Candidate  # with its matches that have a 3D point
+    n_matches: int  # all of its ratio-tested matches
+    hypothesis_inliers: int
+    result: LocalMapResult
+
+
+class _Stopwatch:
+    """Adds up the time of the pipeline stages (``STAGES``) for ``timings_ms``."""
+
+    def __init__(self) -> None:
+        self.t0 = self.last = time.perf_counter()
+        self.ms = {k: 0.0 for k in STAGES}
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.ms[stage] += (now - self.last) * 1e3
+        self.last = now
+
+    def timings(self) -> dict[str, float]:
+        return {**self.ms, "total": (time.perf_counter() - self.t0) * 1e3}
 
 
 class Localizer:
@@ -193,157 +251,173 @@ class Localizer:
         return {"index": int(fr.index[f]), "timestamp": float(fr.timestamp_s[f]),
                 "rgb": fr.rgb[f], "map_frame": int(f)}
 
+    # ------------------------------------------------------------------ the pipeline
+
     def localize(self, query: QueryInput) -> Localization:
         cfg = self.config
-        cam = self.camera
-        t0 = time.perf_counter()
-        timings: dict[str, float] = {}
-
-        def lap(name: str, since: float) -> float:
-            now = time.perf_counter()
-            timings[name] = (now - since) * 1e3
-            return now
-
-        def answer(status: str, reason: str, **kw: Any) -> Localization:
-            timings["total"] = (time.perf_counter() - t0) * 1e3
-            for k in ("extract", "retrieve", "match", "verify", "pose"):
-                timings.setdefault(k, 0.0)
-            res = Localization(status=status, reason=reason, image=query.name,
-                               timestamp_s=query.timestamp_s, timings_ms=timings, **kw)
-            if query.gt_t_world_cam is not None and res.best_frame is not None:
-                res.gt = self._gt_block(res, query.gt_t_world_cam)
-            return res
-
-        keypoints, desc = extract(query.image, self.data.orb_config)
-        n_kp = len(keypoints)
-        undist = cam.undistort_points(keypoints[:, :2]) if n_kp else np.zeros((0, 2))
-        t = lap("extract", t0)
+        watch = _Stopwatch()
+        feats = self.extract(query.image)
+        watch.lap("extract")
+        n_kp = len(feats)
         if n_kp < cfg.min_keypoints:
-            return answer(STATUS_NO_MATCH, f"too few features ({n_kp} < {cfg.min_keypoints})",
-                          n_keypoints=n_kp)
-
-        cands = self.retriever.candidates(desc, top_k=cfg.top_k, ratio=cfg.ratio,
-                                          max_distance=cfg.max_distance, knn=cfg.knn,
-                                          mutual=cfg.mutual)
-        t = lap("retrieve", t)
+            return self._answer(query, watch, STATUS_NO_MATCH,
+                                f"too few features ({n_kp} < {cfg.min_keypoints})",
+                                n_keypoints=n_kp)
+        cands = self.retrieve(feats)
+        watch.lap("retrieve")
+        base: dict[str, Any] = {"n_keypoints": n_kp, "n_candidates": len(cands),
+                                "query_keypoints_px": feats.keypoints[:, :2]}
         if not cands:
-            return answer(STATUS_NO_MATCH, "too few matches (no map frame shares a feature)",
-                          n_keypoints=n_kp)
-        match_ratio = cands[0].votes / n_kp
-        # keep the matches that have a 3D point
-        usable = []
-        for c in cands:
-            # (looked up per candidate: a map-wide mask would read every point at load)
-            ok = np.isfinite(self.data.features.points_world[c.map_rows]).all(axis=1)
-            usable.append(Candidate(c.frame, c.query_idx[ok], c.map_rows[ok], c.distances[ok]))
-        t = lap("match", t)
-        base = {"n_keypoints": n_kp, "match_ratio": match_ratio, "n_candidates": len(cands),
-                "query_keypoints_px": keypoints[:, :2]}
-        if cfg.min_match_ratio > 0 and match_ratio < cfg.min_match_ratio:
-            return answer(STATUS_NO_MATCH,
-                          f"match ratio {match_ratio:.2f} below {cfg.min_match_ratio:.2f}",
-                          best_frame=cands[0].frame, best_frame_info=self.frame_info(
-                              cands[0].frame), n_matches=cands[0].votes, **base)
-
-        K = cam.K
-        pts_world = self.data.features.points_world
-        best: tuple[Candidate, PnPResult] | None = None
-        most_matches = max(c.votes for c in usable)
-        # candidates come sorted by votes; inliers <= matches, so once a candidate has
-        # fewer matches than the best inlier count it cannot win and the rest are skipped
-        for c in sorted(usable, key=lambda c: -c.votes):
-            if c.votes < cfg.min_matches or (best is not None and c.votes <= best[1].n_inliers):
-                break
-            res = solve_pnp(pts_world[c.map_rows], undist[c.query_idx], K,
-                            ransac_px=cfg.pnp_ransac_px, iterations=cfg.pnp_iterations)
-            if res is not None and (best is None or res.n_inliers > best[1].n_inliers):
-                best = (c, res)
-        t = lap("verify", t)
-        if best is None:
-            if most_matches < cfg.min_matches:
-                reason = f"too few matches (best view {most_matches} < {cfg.min_matches})"
-            else:
-                reason = "too few inliers (no candidate gave a PnP pose)"
-            return answer(STATUS_NO_MATCH, reason, n_matches=most_matches, **base)
-        cand, pnp = best
-        info = self.frame_info(cand.frame)
-        if pnp.n_inliers < cfg.min_inliers:
-            return answer(STATUS_NO_MATCH,
-                          f"too few inliers (best view {pnp.n_inliers} < {cfg.min_inliers})",
-                          best_frame=cand.frame, best_frame_info=info, n_matches=cand.votes,
-                          n_inliers=pnp.n_inliers, n_inliers_best_view=pnp.n_inliers, **base)
-
-        if cfg.pool_candidates and len(usable) > 1:
-            pnp = self._pooled_refine(usable, pnp, undist, K) or pnp
-        t_world_cam = pnp.t_world_cam
-        # two-view relative pose to the best view (the paper's homography, and E), on the
-        # best view's PnP inliers (verified matches), at most MAX_TWO_VIEW_POINTS of them
-        feats = self.data.features
-        best_inl = best[1].inliers
-        if len(best_inl) > MAX_TWO_VIEW_POINTS:
-            best_inl = best_inl[np.linspace(0, len(best_inl) - 1, MAX_TWO_VIEW_POINTS).astype(int)]
-        pm = feats.keypoints_undist[cand.map_rows[best_inl]].astype(np.float64)
-        pq2 = undist[cand.query_idx[best_inl]]
-        K_m = self.data.camera.K
-        ess = essential_pose(pm, pq2, K_m, K, ransac_px=cfg.essential_ransac_px)
-        hom = homography_pose(pm, pq2, K_m, K, ransac_px=cfg.homography_ransac_px,
-                              reference_R=None if ess is None else ess.R_q_m)
-        pq = undist[cand.query_idx]
-        map_pose = self.data.frames.t_world_cam[cand.frame]
-        pnp_rel = relative_rotation(map_pose, t_world_cam)
-        # inliers of the best view under the final pose (for drawing and distance)
-        err = reprojection_errors_px(pts_world[cand.map_rows], pq, K, pnp.R_cam_world,
-                                     pnp.t_cam_world)
-        inl = err <= cfg.pnp_ransac_px
-        inlier_pairs = np.stack([cand.query_idx[inl], cand.map_rows[inl]], axis=1)
-        distance, source, centre = self._distance(query, keypoints, inlier_pairs, pnp)
-        lap("pose", t)
-        return answer(
-            STATUS_LOCALIZED, "", best_frame=cand.frame, best_frame_info=info,
-            n_matches=cand.votes, n_inliers=pnp.n_inliers,
-            n_inliers_best_view=best[1].n_inliers, t_world_cam=t_world_cam,
-            reproj_rmse_px=pnp.reproj_rmse_px, homography=hom, essential=ess,
-            pnp_relative_R=pnp_rel, distance_m=distance, distance_source=source,
-            distance_centre_m=centre, inlier_pairs=inlier_pairs, **base,
+            return self._answer(query, watch, STATUS_NO_MATCH,
+                                "too few matches (no map frame shares a feature)", **base)
+        verified, reason = self.verify_candidates(feats, cands, watch)
+        base["n_verified"] = len(verified)
+        if not verified or verified[-1].result.n_inliers < cfg.min_inliers:
+            best = max(verified, key=lambda v: v.result.n_inliers, default=None)
+            if best is not None:
+                n = best.result.n_inliers
+                base.update(self._best_view_fields(best, n_kp),
+                            n_local_frames=best.result.n_frames,
+                            position_std_m=best.result.position_std_m)
+                if reason is None or n > 0:
+                    reason = f"too few inliers (best view {n} < {cfg.min_inliers})"
+            return self._answer(query, watch, STATUS_NO_MATCH, reason or "too few matches",
+                                **base)
+        best = verified[-1]
+        t_world_cam = cam_from_world_to_tum(best.result.R_cam_world, best.result.t_cam_world)
+        watch.lap("verify")
+        hom, ess = self.relative_pose(feats, best.cand)
+        inlier_pairs = best.result.inlier_pairs
+        distance, source, centre = self.distance(query, feats, inlier_pairs, t_world_cam)
+        watch.lap("pose")
+        return self._answer(
+            query, watch, STATUS_LOCALIZED, "", **base, **self._best_view_fields(best, n_kp),
+            n_local_frames=best.result.n_frames,
+            accepted_by="local_map" if cfg.local_map else "best_view",
+            t_world_cam=t_world_cam,
+            reproj_rmse_px=self._rmse(best.result, feats),
+            position_std_m=best.result.position_std_m,
+            homography=hom, essential=ess,
+            pnp_relative_R=relative_rotation(self.data.frames.t_world_cam[best.cand.frame],
+                                             t_world_cam),
+            distance_m=distance, distance_source=source, distance_centre_m=centre,
+            inlier_pairs=inlier_pairs,
         )
 
-    def _pooled_refine(self, usable: list[Candidate], pnp: PnPResult, undist: np.ndarray,
-                       K: np.ndarray) -> PnPResult | None:
-        """Refine on the union of all candidates' matches that agree with ``pnp``.
+    # -------------------------------------------------------------------- the stages
 
-        One map point per query keypoint: the one with the smallest reprojection error.
-        """
-        import cv2
+    def extract(self, image: np.ndarray) -> QueryFeatures:
+        """ORB keypoints and descriptors with the map's settings, undistorted."""
+        keypoints, desc = extract(image, self.data.orb_config)
+        undist = (self.camera.undistort_points(keypoints[:, :2]) if len(keypoints)
+                  else np.zeros((0, 2)))
+        return QueryFeatures(keypoints, undist, desc)
 
-        q = np.concatenate([c.query_idx for c in usable])
-        r = np.concatenate([c.map_rows for c in usable])
-        X = self.data.features.points_world[r].astype(np.float64)
-        err = reprojection_errors_px(X, undist[q], K, pnp.R_cam_world, pnp.t_cam_world)
-        order = np.lexsort((err, q))
-        q, r, err, X = q[order], r[order], err[order], X[order]
-        first = np.concatenate([[True], q[1:] != q[:-1]])
-        keep = first & (err <= self.config.pnp_ransac_px)
-        if keep.sum() < max(pnp.n_inliers, 6):
+    def retrieve(self, feats: QueryFeatures) -> list[Candidate]:
+        """The top-K candidate views, most votes first."""
+        cfg = self.config
+        return self.retriever.rank(feats.descriptors, top_k=cfg.top_k, ratio=cfg.ratio,
+                                   max_distance=cfg.max_distance, knn=cfg.knn,
+                                   mutual=cfg.mutual)
+
+    def match(self, feats: QueryFeatures, cand: Candidate) -> tuple[Candidate, int]:
+        """A candidate's full ratio-tested matches that have a 3D point, and the count
+        of all its ratio-tested matches."""
+        cfg = self.config
+        m = self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
+                                 max_distance=cfg.max_distance, mutual=cfg.mutual)
+        # (looked up per candidate: a map-wide mask would read every point at load)
+        ok = np.isfinite(self.data.features.depth_m[m.map_rows])
+        return m.subset(ok), m.n_matches
+
+    def verify_candidates(self, feats: QueryFeatures, cands: list[Candidate],
+                          watch: _Stopwatch) -> tuple[list[_Verified], str | None]:
+        """Match and verify the candidates in vote order (see the module docstring).
+        Returns the verified ones, the one with most inliers last, and, when none could
+        be verified, why."""
+        cfg = self.config
+        out: list[_Verified] = []
+        most_matches = 0
+        reason = None
+        for cand in cands:
+            m, n_all = self.match(feats, cand)
+            watch.lap("match")
+            most_matches = max(most_matches, n_all)
+            if cfg.min_match_ratio > 0 and n_all / len(feats) < cfg.min_match_ratio:
+                reason = (f"match ratio {n_all / len(feats):.2f} below "
+                          f"{cfg.min_match_ratio:.2f}")
+                continue
+            if m.n_matches < cfg.min_matches:
+                continue
+            v = self.verify(feats, m, n_all, known=[o.result for o in out])
+            watch.lap("verify")
+            if v is None:
+                reason = reason or "too few inliers (no candidate gave a PnP pose)"
+                continue
+            out.append(v)
+            if v.result.n_inliers >= max(cfg.stop_inliers, cfg.min_inliers):
+                break
+        out.sort(key=lambda v: v.result.n_inliers)  # the best last (stable: first of equals)
+        if not out and reason is None:
+            reason = f"too few matches (best view {most_matches} < {cfg.min_matches})"
+        return out, reason
+
+    def verify(self, feats: QueryFeatures, cand: Candidate, n_all: int,
+               known: list[LocalMapResult] = ()) -> _Verified | None:
+        """PnP hypothesis from one candidate's matches, then (``local_map``) the check
+        against the mapped views near it. None without a hypothesis, or when the
+        hypothesis lies within 5 cm and 3 degrees of a ``known`` verified pose."""
+        cfg = self.config
+        K = self.camera.K
+        cand = cand.subset(self.data.features.depth_m[cand.map_rows] <= cfg.hypothesis_max_depth_m)
+        X = self.data.features.points_world[cand.map_rows]
+        hyp = solve_pnp(X, feats.undist[cand.query_idx], K, ransac_px=cfg.pnp_ransac_px,
+                        iterations=cfg.pnp_iterations)
+        if hyp is None or hyp.n_inliers < min(cfg.min_hypothesis_inliers, cfg.min_inliers):
             return None
-        obj, img = X[keep], undist[q[keep]]
-        rvec = cv2.Rodrigues(pnp.R_cam_world)[0]
-        rvec, tvec = cv2.solvePnPRefineLM(obj.reshape(-1, 1, 3), img.reshape(-1, 1, 2), K, None,
-                                          rvec, pnp.t_cam_world.reshape(3, 1).copy())
-        R = cv2.Rodrigues(rvec)[0]
-        t = tvec.reshape(3)
-        e = reprojection_errors_px(obj, img, K, R, t)
-        good = e <= self.config.pnp_ransac_px
-        if good.sum() < 6:
-            return None
-        # inliers index the pooled (query, map point) pairs
-        return PnPResult(R, t, np.flatnonzero(good), float(np.sqrt(np.mean(e[good] ** 2))))
+        for k in known:
+            te, re = pose_errors(hyp.t_world_cam,
+                                 cam_from_world_to_tum(k.R_cam_world, k.t_cam_world))
+            if te < 0.05 and re < 3.0:
+                return None
+        seed = np.stack([cand.query_idx[hyp.inliers], cand.map_rows[hyp.inliers],
+                         cand.distances[hyp.inliers]], axis=1)
+        if not cfg.local_map:
+            inl = np.ones(len(seed), bool)
+            res = LocalMapResult(hyp.R_cam_world, hyp.t_cam_world, seed[:, :2], inl, 1)
+            return _Verified(cand, n_all, hyp.n_inliers, res)
+        frames = localmap.local_frames(self.data, hyp.t_world_cam, cand.frame,
+                                       max_frames=cfg.local_map_frames)
+        res = localmap.verify(feats, self.data, frames, seed, hyp.R_cam_world, hyp.t_cam_world,
+                              K, (self.camera.width, self.camera.height),
+                              radii_px=cfg.search_radii_px, max_distance=cfg.max_distance,
+                              inlier_px=cfg.pnp_ransac_px)
+        return _Verified(cand, n_all, hyp.n_inliers, res)
 
-    def _distance(self, query: QueryInput, keypoints: np.ndarray, inlier_pairs: np.ndarray,
-                  pnp: PnPResult) -> tuple[float | None, str, float | None]:
-        """Median distance to the scene: query depth at inliers, else map points in view."""
+    def relative_pose(self, feats: QueryFeatures, cand: Candidate
+                      ) -> tuple[RelativePose | None, RelativePose | None]:
+        """Homography and essential matrix from the best view's ratio-tested matches
+        (at most ``MAX_TWO_VIEW_POINTS``), each fitted with its own RANSAC."""
+        cfg = self.config
+        m = self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
+                                 max_distance=cfg.max_distance, mutual=cfg.mutual)
+        sel = np.arange(m.n_matches)
+        if len(sel) > MAX_TWO_VIEW_POINTS:
+            sel = np.linspace(0, len(sel) - 1, MAX_TWO_VIEW_POINTS).astype(int)
+        pm = self.data.features.keypoints_undist[m.map_rows[sel]].astype(np.float64)
+        pq = feats.undist[m.query_idx[sel]]
+        K_m, K_q = self.data.camera.K, self.camera.K
+        hom = homography_pose(pm, pq, K_m, K_q, ransac_px=cfg.homography_ransac_px)
+        ess = essential_pose(pm, pq, K_m, K_q, ransac_px=cfg.essential_ransac_px)
+        return hom, ess
+
+    def distance(self, query: QueryInput, feats: QueryFeatures, inlier_pairs: np.ndarray,
+                 t_world_cam: np.ndarray) -> tuple[float | None, str, float | None]:
+        """Median distance to the scene: query depth at the inlier keypoints, else the
+        depth of the inlier map points seen from the estimated pose."""
         cam = self.camera
         if query.depth_raw is not None:
-            d = sample_depth_m(query.depth_raw, keypoints[inlier_pairs[:, 0], :2],
+            d = sample_depth_m(query.depth_raw, feats.keypoints[inlier_pairs[:, 0], :2],
                                cam.depth_scale, max_rel_spread=np.inf)
             d = d[np.isfinite(d)]
             h, w = query.depth_raw.shape
@@ -354,10 +428,34 @@ class Localizer:
             if len(d):
                 return float(np.median(d)), "query_depth", centre
             return None, "", centre
-        X = self.data.features.points_world[inlier_pairs[:, 1]].astype(np.float64)
-        z = (X @ pnp.R_cam_world.T + pnp.t_cam_world)[:, 2]
+        z = inlier_depths_m(self.data, inlier_pairs, t_world_cam)
         z = z[np.isfinite(z) & (z > 0)]
         return (float(np.median(z)) if len(z) else None), "map_points", None
+
+    # ----------------------------------------------------------------------- helpers
+
+    def _best_view_fields(self, v: _Verified, n_kp: int) -> dict[str, Any]:
+        return {"best_frame": v.cand.frame, "best_frame_info": self.frame_info(v.cand.frame),
+                "n_matches": v.n_matches, "match_ratio": v.n_matches / n_kp,
+                "n_inliers_best_view": v.hypothesis_inliers, "n_inliers": v.result.n_inliers}
+
+    def _rmse(self, res: LocalMapResult, feats: QueryFeatures) -> float | None:
+        """Reprojection RMSE (px) of the final pose over its inliers."""
+        pairs = res.inlier_pairs
+        if len(pairs) == 0:
+            return None
+        err = reprojection_errors_px(self.data.features.points_world[pairs[:, 1]],
+                                     feats.undist[pairs[:, 0]], self.camera.K,
+                                     res.R_cam_world, res.t_cam_world)
+        return float(np.sqrt(np.mean(err ** 2)))
+
+    def _answer(self, query: QueryInput, watch: _Stopwatch, status: str, reason: str,
+                **kw: Any) -> Localization:
+        res = Localization(status=status, reason=reason, image=query.name,
+                           timestamp_s=query.timestamp_s, timings_ms=watch.timings(), **kw)
+        if query.gt_t_world_cam is not None and res.best_frame is not None:
+            res.gt = self._gt_block(res, query.gt_t_world_cam)
+        return res
 
     def _gt_block(self, res: Localization, gt: np.ndarray) -> dict[str, float]:
         assert res.best_frame is not None
@@ -375,6 +473,15 @@ class Localizer:
             if res.essential is not None:
                 out["essential_rot_err_deg"] = rotation_error_deg(res.essential.R_q_m, R_gt)
         return out
+
+
+def inlier_depths_m(data: MapData, inlier_pairs: np.ndarray, t_world_cam: np.ndarray
+                    ) -> np.ndarray:
+    """Depth (N,) of the inlier map points ``inlier_pairs[:, 1]`` in the frame of the camera
+    at ``t_world_cam``, metres. Their median is ``Localization.distance_m`` of a query
+    localized without depth."""
+    X = data.features.points_world[np.asarray(inlier_pairs)[:, 1]]
+    return world_to_camera(X, t_world_cam)[:, 2]
 
 
 def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,

@@ -1,0 +1,272 @@
+"""Verifying a pose hypothesis against the local map (ORB-SLAM's relocalizer).
+
+A PnP pose from one candidate view is checked against the mapped views near it:
+
+1. ``local_frames``: the mapped frames whose cameras are closest to the hypothesis
+   (centre within ``max_distance_m``, optical axes within ``max_angle_deg``); the
+   candidate itself comes first.
+2. ``search_by_projection``: their 3D points are projected into the query with the
+   hypothesis; a point is kept when it lies in front of the camera, inside the image,
+   is seen within 60 degrees of the direction it was mapped from and at a distance
+   whose predicted pyramid level exists. Each point is matched to the query keypoint
+   with the smallest Hamming distance within ``radius_px`` times the scale of its
+   predicted level and at a neighbouring level (best <= ``max_distance``; when the
+   second best is at the same level, best < ``ratio`` * second). The matches must
+   agree on the rotation between map and query keypoint angles (the three fullest
+   bins of a 30-bin histogram).
+3. ``verify``: hypothesis matches and projection matches are pooled, each query
+   keypoint keeping the map point that reprojects closest to it (the views of one
+   physical point differ by their depth noise), the pose is refined robustly with each
+   residual scaled by its keypoint's pyramid scale (``reloc.geometry.refine_pose``),
+   then searched again in a narrower window and refined again. Acceptance counts
+   *distinct query keypoints* that are inliers of the final pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from reloc.geometry import cam_from_world, refine_pose, reprojection_errors_px
+from reloc.mapdb import MapData
+from reloc.matching import hamming_distances
+
+ROTATION_BINS = 30
+MIN_VIEW_COS = 0.5  # a point is matched only if seen within 60 degrees of its mapped direction
+
+
+@dataclass(frozen=True)
+class QueryFeatures:
+    """The query's ORB features: keypoints (N, 6) raw px (``features.KEYPOINT_COLUMNS``),
+    undistorted pixels (N, 2), descriptors (N, 32) uint8."""
+
+    keypoints: np.ndarray
+    undist: np.ndarray
+    descriptors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.descriptors)
+
+    @property
+    def octave(self) -> np.ndarray:
+        return self.keypoints[:, 4].astype(np.int64)
+
+    @property
+    def angle_deg(self) -> np.ndarray:
+        return self.keypoints[:, 3].astype(np.float64)
+
+
+@dataclass
+class LocalMapResult:
+    """The refined pose and its matches: pairs (P, 2) of (query_idx, map_row), one per
+    query keypoint; ``inliers`` (P,) bool under the final pose."""
+
+    R_cam_world: np.ndarray
+    t_cam_world: np.ndarray
+    pairs: np.ndarray
+    inliers: np.ndarray
+    n_frames: int
+    position_std_m: float = np.inf  # of the camera centre (``RefinedPose``)
+
+    @property
+    def n_inliers(self) -> int:
+        """Inlier matches: one per query keypoint, so distinct query keypoints."""
+        return int(self.inliers.sum())
+
+    @property
+    def inlier_pairs(self) -> np.ndarray:
+        return self.pairs[self.inliers]
+
+
+def local_frames(data: MapData, t_world_cam: np.ndarray, anchor: int, *, max_frames: int = 6,
+                 max_distance_m: float = 1.0, max_angle_deg: float = 45.0) -> np.ndarray:
+    """The ``max_frames`` mapped frames closest to a camera pose (centre within
+    ``max_distance_m``, optical axes within ``max_angle_deg``; 10 cm count as much as 10
+    degrees), ``anchor`` first."""
+    poses = np.asarray(data.frames.t_world_cam, np.float64)
+    R_cw, _ = cam_from_world(t_world_cam)
+    centre_q = np.asarray(t_world_cam, np.float64)[:3]
+    dist = np.linalg.norm(poses[:, :3] - centre_q, axis=1)
+    angle = np.degrees(np.arccos(np.clip(_optical_axes(poses) @ R_cw[2], -1.0, 1.0)))
+    near = np.flatnonzero((dist <= max_distance_m) & (angle <= max_angle_deg)
+                          & (np.arange(len(poses)) != anchor))
+    order = near[np.argsort(dist[near] / 0.1 + angle[near] / 10.0, kind="stable")]
+    return np.concatenate([[int(anchor)], order[:max_frames - 1]]).astype(np.int64)
+
+
+def _optical_axes(poses: np.ndarray) -> np.ndarray:
+    """(F, 3) world direction of each camera's z axis, from (F, 7) TUM poses."""
+    q = poses[:, 3:7] / np.linalg.norm(poses[:, 3:7], axis=1, keepdims=True)
+    x, y, z, w = q.T
+    # third column of the rotation matrix R_world_cam
+    return np.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)], axis=1)
+
+
+def _frame_rows(data: MapData, frames: np.ndarray, max_depth_m: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Feature rows of ``frames`` that have a 3D point measured at most ``max_depth_m``
+    away, and the frame of each."""
+    off = data.feature_offsets
+    rows = np.concatenate([np.arange(off[f], off[f + 1]) for f in frames])
+    owner = np.repeat(frames, [off[f + 1] - off[f] for f in frames])
+    ok = data.features.depth_m[rows] <= max_depth_m  # NaN (no depth) compares False
+    return rows[ok], owner[ok]
+
+
+def search_by_projection(
+    query: QueryFeatures, data: MapData, frames: np.ndarray, R_cam_world: np.ndarray,
+    t_cam_world: np.ndarray, K: np.ndarray, image_size: tuple[int, int], *,
+    radius_px: float, max_distance: int = 64, ratio: float = 0.9,
+    max_depth_m: float = np.inf,
+) -> np.ndarray:
+    """Matches (P, 3) of (query_idx, map_row, Hamming distance) found by projecting the
+    3D points of ``frames`` into the query with the pose (see the module docstring).
+    A query keypoint may be matched by several map points (of several views)."""
+    empty = np.zeros((0, 3), np.int64)
+    if len(query) == 0 or len(frames) == 0:
+        return empty
+    orb = data.orb_config
+    rows, owner = _frame_rows(data, frames, max_depth_m)
+    X = np.asarray(data.features.points_world[rows], np.float64)
+    Xc = X @ R_cam_world.T + t_cam_world
+    z = Xc[:, 2]
+    w, h = image_size
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * Xc[:, 0] / z + K[0, 2]
+        v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
+    # viewing direction against the direction the point was mapped from
+    centre_q = -R_cam_world.T @ t_cam_world
+    centre_m = np.asarray(data.frames.t_world_cam, np.float64)[owner, :3]
+    dq, dm = X - centre_q, X - centre_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = (dq * dm).sum(1) / (np.linalg.norm(dq, axis=1) * np.linalg.norm(dm, axis=1))
+        level_f = (data.features.keypoints[rows, 4].astype(np.float64)
+                   + np.log(data.features.depth_m[rows] / z) / np.log(orb.scale_factor))
+    ok = ((z > 0.05) & (u >= 0) & (u < w) & (v >= 0) & (v < h) & (cos >= MIN_VIEW_COS)
+          & (level_f > -1.0) & (level_f < orb.n_levels))
+    if not ok.any():
+        return empty
+    rows, uv = rows[ok], np.stack([u[ok], v[ok]], axis=1)
+    pred = np.clip(np.rint(level_f[ok]), 0, orb.n_levels - 1).astype(np.int64)
+    q_oct = query.octave
+    radius = radius_px * orb.scale_factor ** pred
+    p_idx, q_idx = _pairs_within(uv, radius, query.undist)
+    keep = np.abs(q_oct[q_idx] - pred[p_idx]) <= 1
+    p_idx, q_idx = p_idx[keep], q_idx[keep]
+    if len(p_idx) == 0:
+        return empty
+    d = hamming_distances(data.features.descriptors[rows[p_idx]], query.descriptors[q_idx])
+    # per projected point: best and second best query keypoint (d <= 256 < 512)
+    order = np.argsort(p_idx * 512 + d, kind="stable")
+    p_idx, q_idx, d = p_idx[order], q_idx[order], d[order]
+    first = np.concatenate([[True], p_idx[1:] != p_idx[:-1]])
+    starts = np.flatnonzero(first)
+    best = starts
+    has_second = np.concatenate([starts[1:], [len(p_idx)]]) - starts > 1
+    second = np.where(has_second, starts + 1, starts)
+    good = d[best] <= max_distance
+    same_level = q_oct[q_idx[second]] == q_oct[q_idx[best]]
+    good &= ~(has_second & same_level & (d[best] >= ratio * d[second]))
+    best = best[good]
+    m = np.stack([q_idx[best], rows[p_idx[best]], d[best]], axis=1).astype(np.int64)
+    rot_ok = _rotation_consistent(query.angle_deg[m[:, 0]],
+                                  data.features.keypoints[m[:, 1], 3].astype(np.float64))
+    m = m[rot_ok]
+    return m
+
+
+GRID_CELL_PX = 16.0
+
+
+def _pairs_within(points: np.ndarray, radius: np.ndarray, targets: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """All (i, j) with |points[i] - targets[j]| <= radius[i] (pixels), as two index arrays
+    sorted by i. The targets are sorted into rows of ``GRID_CELL_PX`` and by x within a
+    row; each point scans the rows its disc touches, a binary search per row."""
+    if len(points) == 0 or len(targets) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    c = GRID_CELL_PX
+    t_row = np.floor(targets[:, 1] / c).astype(np.int64)
+    span = 1 << 20  # x stays below 2^20 / 2 pixels
+    t_key = t_row * span + np.clip(targets[:, 0], -span / 4, span / 4) + span / 2
+    order = np.argsort(t_key, kind="stable")
+    t_key = t_key[order]
+    r = radius.astype(np.float64)
+    row0 = np.floor((points[:, 1] - r) / c).astype(np.int64)
+    row1 = np.floor((points[:, 1] + r) / c).astype(np.int64)
+    n_rows = row1 - row0 + 1
+    pi = np.repeat(np.arange(len(points)), n_rows)
+    rows = np.repeat(row0, n_rows) + (np.arange(len(pi)) - np.repeat(np.cumsum(n_rows) - n_rows,
+                                                                      n_rows))
+    x = np.clip(points[pi, 0], -span / 4, span / 4) + span / 2
+    lo = np.searchsorted(t_key, rows * span + x - r[pi], side="left")
+    hi = np.searchsorted(t_key, rows * span + x + r[pi], side="right")
+    count = hi - lo
+    i = np.repeat(pi, count)
+    j = order[np.repeat(lo, count) + (np.arange(int(count.sum()))
+                                      - np.repeat(np.cumsum(count) - count, count))]
+    ok = ((points[i, 0] - targets[j, 0]) ** 2 + (points[i, 1] - targets[j, 1]) ** 2
+          <= r[i] ** 2)
+    return i[ok], j[ok]
+
+
+def _rotation_consistent(angle_q_deg: np.ndarray, angle_m_deg: np.ndarray) -> np.ndarray:
+    """Mask of matches in the three fullest bins of the keypoint rotation histogram
+    (a bin with less than a tenth of the fullest one's count is dropped)."""
+    if len(angle_q_deg) == 0:
+        return np.zeros(0, bool)
+    rot = np.mod(angle_q_deg - angle_m_deg, 360.0)
+    b = np.minimum((rot * ROTATION_BINS / 360.0).astype(np.int64), ROTATION_BINS - 1)
+    counts = np.bincount(b, minlength=ROTATION_BINS)
+    top = np.argsort(-counts, kind="stable")[:3]
+    top = top[counts[top] >= 0.1 * counts[top[0]]]
+    return np.isin(b, top)
+
+
+def verify(
+    query: QueryFeatures, data: MapData, frames: np.ndarray, seed_pairs: np.ndarray,
+    R_cam_world: np.ndarray, t_cam_world: np.ndarray, K: np.ndarray,
+    image_size: tuple[int, int], *, radii_px: tuple[float, ...] = (10.0, 3.0),
+    max_distance: int = 64, inlier_px: float = 3.0, max_depth_m: float = np.inf,
+) -> LocalMapResult:
+    """Pool ``seed_pairs`` (P, 3) (query_idx, map_row, distance) -- the hypothesis'
+    inlier matches -- with matches found by projection, refine, search again with
+    each radius of ``radii_px`` in turn (see the module docstring)."""
+    sigma = data.orb_config.scale_factor ** query.octave.astype(np.float64)
+    chi2 = float(inlier_px) ** 2
+    R, t = np.asarray(R_cam_world, np.float64), np.asarray(t_cam_world, np.float64)
+    seeds = np.asarray(seed_pairs, np.int64).reshape(-1, 3)
+    pairs = seeds
+    inl = np.ones(len(pairs), bool)
+    position_std = np.inf
+    for radius in radii_px:
+        found = search_by_projection(query, data, frames, R, t, K, image_size,
+                                     radius_px=radius, max_distance=max_distance,
+                                     max_depth_m=max_depth_m)
+        pairs = best_reprojecting(np.concatenate([pairs[inl], found]), query, data, K, R, t)
+        if len(pairs) < 6:
+            break
+        ref = refine_pose(data.features.points_world[pairs[:, 1]], query.undist[pairs[:, 0]],
+                          K, R, t, sigma_px=sigma[pairs[:, 0]], chi2=chi2)
+        R, t, inl = ref.R_cam_world, ref.t_cam_world, ref.inliers
+        position_std = ref.position_std_m
+    if len(pairs) < 6:
+        inl = np.zeros(len(pairs), bool)
+        position_std = np.inf
+    return LocalMapResult(R, t, pairs[:, :2], inl, len(frames), position_std)
+
+
+def best_reprojecting(matches: np.ndarray, query: QueryFeatures, data: MapData, K: np.ndarray,
+                      R_cam_world: np.ndarray, t_cam_world: np.ndarray) -> np.ndarray:
+    """Of (P, 3) matches, per query keypoint the map point (of any view) that reprojects
+    closest to it under the pose, sorted by query_idx (the views of one physical point
+    differ by their depth noise; the pose picks the copy that fits it best)."""
+    if len(matches) == 0:
+        return matches.reshape(0, 3)
+    err = reprojection_errors_px(data.features.points_world[matches[:, 1]],
+                                 query.undist[matches[:, 0]], K, R_cam_world, t_cam_world)
+    order = np.lexsort((matches[:, 1], err, matches[:, 0]))
+    m = matches[order]
+    first = np.concatenate([[True], m[1:, 0] != m[:-1, 0]])
+    return m[first]
