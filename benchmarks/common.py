@@ -91,3 +91,9 @@ def write_json(path: Path, payload: dict[str, Any]) -> Path:
 def shared_data_dir() -> Path:
     return Path(os.environ.get("RELOC_SHARED_DATA",
                                Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+
+
+def configure_process() -> None:
+    """Process-wide settings of a benchmark run, before faiss loads: OpenMP threads that
+    wait passively (see README "Performance")."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

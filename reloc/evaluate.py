@@ -48,9 +48,16 @@ from reloc import metrics
 from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import EvaluationError
-from reloc.geometry import quat_xyzw_to_matrix
+from reloc.geometry import camera_to_world, pose_errors, quat_angle_deg, world_to_camera
 from reloc.images import read_depth, read_gray, sample_depth_m
-from reloc.localize import Localization, LocalizeConfig, Localizer, QueryInput, load_localizer
+from reloc.localize import (
+    Localization,
+    LocalizeConfig,
+    Localizer,
+    QueryInput,
+    inlier_depths_m,
+    load_localizer,
+)
 from reloc.mapdb import MapData
 from reloc.query import timestamp_from_name
 from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, read_file_list
@@ -82,6 +89,12 @@ class QueryRecord:
     distance_n: int = 0  # how many inlier keypoints have a valid query depth
     recall_hit: bool = False
     false_accept: bool = False
+    # how hard the query was (ground truth): the nearest mapped view and the view overlaps
+    nearest_view_m: float = math.nan
+    nearest_view_deg: float = math.nan
+    overlap_best_view: float = math.nan
+    overlap_max: float = math.nan
+    overlap_max_frame: int | None = None
 
     @property
     def localized(self) -> bool:
@@ -134,6 +147,8 @@ class QueryRecord:
             "n_inliers_best_view": r.n_inliers_best_view,
             "match_ratio": r.match_ratio,
             "n_candidates": r.n_candidates,
+            "n_verified": r.n_verified,
+            "n_local_frames": r.n_local_frames,
             "reproj_rmse_px": r.reproj_rmse_px,
         }
         for prefix, pose in (("est", est), ("gt", gt)):
@@ -144,6 +159,11 @@ class QueryRecord:
             "rot_err_deg": self.rot_err_deg,
             "false_accept": int(self.false_accept),
             "recall_hit": int(self.recall_hit),
+            "nearest_view_m": self.nearest_view_m,
+            "nearest_view_deg": self.nearest_view_deg,
+            "overlap_best_view": self.overlap_best_view,
+            "overlap_max": self.overlap_max,
+            "overlap_max_map_frame": self.overlap_max_frame,
             "theta_deg": self.gt_value("theta_deg"),
             "view_distance_m": self.gt_value("view_distance_m"),
             "homography_rot_err_deg": self.gt_value("homography_rot_err_deg"),
@@ -272,18 +292,6 @@ def _subsample(items: list, every: int, limit: int | None) -> list:
 # ------------------------------------------------------------------------- running
 
 
-def inlier_depths_m(data: MapData, result: Localization) -> np.ndarray:
-    """Depth (N,) of the best view's inlier map points in the estimated camera frame, m.
-
-    Their median is ``Localization.distance_m`` of a query localized without depth.
-    """
-    if result.inlier_pairs is None or result.t_world_cam is None:
-        return np.zeros(0)
-    X = np.asarray(data.features.points_world[result.inlier_pairs[:, 1]], np.float64)
-    T = np.asarray(result.t_world_cam, np.float64)
-    return ((X - T[:3]) @ quat_xyzw_to_matrix(T[3:7]))[:, 2]
-
-
 def scene_distances(depth_raw: np.ndarray, result: Localization, data: MapData,
                     depth_scale: float) -> tuple[float | None, float | None, int]:
     """(estimated, measured, n): medians over the best view's inlier keypoints that have
@@ -299,7 +307,7 @@ def scene_distances(depth_raw: np.ndarray, result: Localization, data: MapData,
         return None, None, 0
     px = result.query_keypoints_px[result.inlier_pairs[:, 0], :2]
     measured = sample_depth_m(depth_raw, px, depth_scale).astype(np.float64)
-    estimated = inlier_depths_m(data, result)
+    estimated = inlier_depths_m(data, result.inlier_pairs, result.t_world_cam)
     ok = np.isfinite(measured) & np.isfinite(estimated) & (estimated > 0)
     if not ok.any():
         return None, None, 0
@@ -310,6 +318,60 @@ def _best_view_gt(localizer: Localizer, result: Localization) -> np.ndarray:
     if result.best_frame is None:
         return _NAN7
     return np.asarray(localizer.data.frames.t_world_cam[result.best_frame], np.float64)
+
+
+OVERLAP_STRIDE_PX = 8  # the query's depth image is sampled every 8th pixel for overlaps
+
+
+def view_overlaps(depth_raw: np.ndarray, query_camera: Camera, gt_t_world_cam: np.ndarray,
+                  map_poses: np.ndarray, map_camera: Camera,
+                  stride_px: int = OVERLAP_STRIDE_PX) -> np.ndarray:
+    """View overlap (F,) of each mapped view with a query (``reloc.metrics``): the
+    fraction of the query's valid depth points, sampled every ``stride_px`` pixels and
+    placed in the world with its ground-truth pose, that lie in front of the mapped
+    camera (``map_poses`` (F, 7) t_world_cam) and inside its image. NaN without a
+    valid depth point."""
+    h, w = depth_raw.shape
+    ys, xs = np.mgrid[stride_px // 2:h:stride_px, stride_px // 2:w:stride_px]
+    raw = depth_raw[ys, xs].reshape(-1)
+    ok = raw > 0
+    if not ok.any():
+        return np.full(len(map_poses), np.nan)
+    px = np.stack([xs.reshape(-1)[ok], ys.reshape(-1)[ok]], axis=1).astype(np.float64)
+    pts = query_camera.backproject(query_camera.undistort_points(px),
+                                   raw[ok] / query_camera.depth_scale)
+    X = camera_to_world(pts, gt_t_world_cam)
+    out = np.empty(len(map_poses))
+    K = map_camera.K
+    for f, pose in enumerate(np.asarray(map_poses, np.float64)):
+        Xc = world_to_camera(X, pose)
+        z = Xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * Xc[:, 0] / z + K[0, 2]
+            v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
+        inside = (z > 0) & (u >= 0) & (u < map_camera.width) & (v >= 0) & \
+            (v < map_camera.height)
+        out[f] = inside.mean()
+    return out
+
+
+def _difficulty(rec: QueryRecord, data: MapData, depth: np.ndarray | None,
+                camera: Camera) -> None:
+    """The nearest mapped view and the view overlaps of a query (ground truth)."""
+    poses = np.asarray(data.frames.t_world_cam, np.float64)
+    gt = rec.gt_t_world_cam
+    dist = np.linalg.norm(poses[:, :3] - gt[:3], axis=1)
+    near = int(np.argmin(dist))
+    rec.nearest_view_m = float(dist[near])
+    rec.nearest_view_deg = quat_angle_deg(poses[near, 3:7], gt[3:7])
+    if depth is None:
+        return
+    ov = view_overlaps(depth, camera, gt, poses, data.camera)
+    if np.isfinite(ov).any():
+        best = int(np.nanargmax(ov))
+        rec.overlap_max, rec.overlap_max_frame = float(ov[best]), best
+        if rec.result.best_frame is not None:
+            rec.overlap_best_view = float(ov[rec.result.best_frame])
 
 
 def _run_query(localizer: Localizer, root: Path, frame: Frame) -> QueryRecord:
@@ -324,8 +386,9 @@ def _run_query(localizer: Localizer, root: Path, frame: Frame) -> QueryRecord:
     rec = QueryRecord(rgb=frame.rgb, index=frame.index, timestamp_s=frame.timestamp_s,
                       depth=frame.depth or "", gt_t_world_cam=gt, result=result,
                       best_gt_t_world_cam=_best_view_gt(localizer, result))
-    if result.localized and frame.depth:
-        depth = read_depth(root / frame.depth, expected_size=size)
+    depth = read_depth(root / frame.depth, expected_size=size) if frame.depth else None
+    _difficulty(rec, localizer.data, depth, cam)
+    if result.localized and depth is not None:
         rec.distance_est_m, rec.distance_ref_m, rec.distance_n = scene_distances(
             depth, result, localizer.data, cam.depth_scale)
     return rec
@@ -344,6 +407,40 @@ def _run_negative(localizer: Localizer, path: Path, folder: Path) -> QueryRecord
                        gt_t_world_cam=_NAN7, result=result,
                        best_gt_t_world_cam=_best_view_gt(localizer, result),
                        false_accept=result.localized)
+
+
+def summarize_records(queries: list[QueryRecord],
+                      negatives: list[QueryRecord] | None = None) -> dict[str, Any]:
+    """The metric part of ``summary.json`` (``reloc.metrics.summarize_queries``) from
+    evaluated queries (and negatives, or None); sets each query's errors, recall hit and
+    false accept. Records of several evaluations can be pooled."""
+    est = np.array([q.est_t_world_cam for q in queries]).reshape(-1, 7)
+    gt = np.array([q.gt_t_world_cam for q in queries]).reshape(-1, 7)
+    trans, rot = pose_errors(est, gt)
+    best_overlap = metrics.as_float([q.overlap_best_view for q in queries])
+    hits = metrics.overlap_hits(best_overlap)
+    localized = np.array([q.localized for q in queries], dtype=bool)
+    fa = metrics.false_accept_mask(localized, trans, rot)
+    for i, q in enumerate(queries):
+        q.trans_err_m, q.rot_err_deg = float(trans[i]), float(rot[i])
+        q.recall_hit, q.false_accept = bool(hits[i]), bool(fa[i])
+
+    def column(key: str) -> np.ndarray:
+        return metrics.as_float([q.gt_value(key) for q in queries])
+
+    return metrics.summarize_queries(
+        localized=localized, trans_err_m=trans, rot_err_deg=rot, recall_hit=hits,
+        timings_ms=[q.result.timings_ms for q in queries],
+        max_overlap=metrics.as_float([q.overlap_max for q in queries]),
+        best_view_overlap=best_overlap,
+        nearest_view_m=metrics.as_float([q.nearest_view_m for q in queries]),
+        theta_deg=column("theta_deg"),
+        homography_rot_err_deg=column("homography_rot_err_deg"),
+        essential_rot_err_deg=column("essential_rot_err_deg"),
+        distance_err_m=metrics.as_float([q.distance_err_m for q in queries]),
+        negatives_localized=(None if negatives is None
+                             else np.array([n.localized for n in negatives], dtype=bool)),
+    )
 
 
 def map_info(data: MapData) -> dict[str, Any]:
@@ -438,30 +535,7 @@ def evaluate(
             assert neg_root is not None
             negatives.append(_run_negative(localizer, item, neg_root))
 
-    est = np.array([q.est_t_world_cam for q in queries]).reshape(-1, 7)
-    gt = np.array([q.gt_t_world_cam for q in queries]).reshape(-1, 7)
-    best_gt = np.array([q.best_gt_t_world_cam for q in queries]).reshape(-1, 7)
-    trans, rot = metrics.pose_errors(est, gt)
-    hits = metrics.retrieval_hits(gt, best_gt)
-    localized = np.array([q.localized for q in queries], dtype=bool)
-    fa = metrics.false_accept_mask(localized, trans, rot)
-    for i, q in enumerate(queries):
-        q.trans_err_m, q.rot_err_deg = float(trans[i]), float(rot[i])
-        q.recall_hit, q.false_accept = bool(hits[i]), bool(fa[i])
-
-    def column(key: str) -> np.ndarray:
-        return metrics.as_float([q.gt_value(key) for q in queries])
-
-    summary = metrics.summarize_queries(
-        localized=localized, trans_err_m=trans, rot_err_deg=rot, recall_hit=hits,
-        timings_ms=[q.result.timings_ms for q in queries],
-        theta_deg=column("theta_deg"),
-        homography_rot_err_deg=column("homography_rot_err_deg"),
-        essential_rot_err_deg=column("essential_rot_err_deg"),
-        distance_err_m=metrics.as_float([q.distance_err_m for q in queries]),
-        negatives_localized=(None if neg_paths is None
-                             else np.array([n.localized for n in negatives], dtype=bool)),
-    )
+    summary = summarize_records(queries, None if neg_paths is None else negatives)
     summary.update({
         "reloc_version": __version__,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -476,7 +550,8 @@ def evaluate(
         "query_camera": localizer.camera.name,
         "thresholds": {
             "false_accept": {"m": metrics.FALSE_ACCEPT_M, "deg": metrics.FALSE_ACCEPT_DEG},
-            "recall_at_1": {"m": metrics.RECALL_M, "deg": metrics.RECALL_DEG},
+            "worse": {"m": metrics.WORSE_M, "deg": metrics.WORSE_DEG},
+            "recall_at_1": {"min_overlap": metrics.RECALL_OVERLAP},
             "within": {name: {"m": m, "deg": d} for name, m, d in metrics.WITHIN_THRESHOLDS},
         },
         "seconds": time.perf_counter() - t_start,

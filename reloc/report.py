@@ -322,9 +322,13 @@ def report_markdown(result: EvaluationResult, plots: bool = True) -> str:
         f"| false accepts | {s['n_false_accepts']} (pose off by > "
         f"{s['thresholds']['false_accept']['m']} m or > {s['thresholds']['false_accept']['deg']}"
         " deg, plus accepted negatives) |",
-        f"| recall@1 | {_pct(s['recall_at_1'])} (best view within "
-        f"{s['thresholds']['recall_at_1']['m']} m and {s['thresholds']['recall_at_1']['deg']}"
-        " deg of the query) |",
+        f"| accepted worse than {s['thresholds']['worse']['m'] * 100:g} cm / "
+        f"{s['thresholds']['worse']['deg']:g} deg | {s['n_accepted_worse_5cm_5deg']} |",
+        f"| recall@1 | {_pct(s['recall_at_1'])} (the best view sees >= "
+        f"{s['thresholds']['recall_at_1']['min_overlap']:.0%} of the query's depth points) |",
+        f"| ceiling | {s['overlap']['n_with_overlapping_view']} of {n} queries have a mapped "
+        f"view that sees >= {s['thresholds']['recall_at_1']['min_overlap']:.0%} of their depth "
+        f"points ({s['overlap']['n_with_depth']} with depth) |",
         f"| latency | median {_f(s['latency_ms']['median'], '.1f')} ms, "
         f"p95 {_f(s['latency_ms']['p95'], '.1f')} ms |",
     ]

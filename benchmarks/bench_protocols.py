@@ -1,0 +1,226 @@
+"""Every evaluation protocol of ../shared/PROTOCOLS.md on the shared frames, index and exact
+retrieval in the same run.
+
+    python -m benchmarks.bench_protocols [--data ../shared/data] [--protocols revisit,sparse,...]
+        [--modes index,exact] [--set key=value ...] [--workdir DIR]
+
+Protocols (each a split of one shared recording into map and query frames; the queries
+never enter the map; maps built by ``reloc.build.build_map`` as ``reloc build-map`` does):
+
+* ``revisit``: map the first half of the recording by time (``--range :T/2``), query every
+  frame of the second half (fr1_xyz, fr3_teddy).
+* ``sparse``: map every 20th frame of fr1_xyz (2 s apart) and every 10th of fr3_teddy
+  (0.67 s apart) (``--stride N``), query all others.
+* ``interleaved``: every 5th frame held out, at the 5 offsets (five maps per recording), so
+  that every frame with ground truth is a query once; the index/exact ratio of the median
+  errors with a 95 % paired bootstrap interval.
+* negatives: every frame of the *other* recording is queried against every map above
+  (the offset-0 map for interleaved); each one localized is a false accept.
+
+Per protocol and mode: queries, localized, within 1 cm/1 deg ... 10 cm/10 deg (fractions of
+all queries), median / p90 / max errors, accepted queries worse than 25 cm or 10 deg and
+worse than 5 cm / 5 deg, latency median / p95, recall@1 by view overlap, and the ceiling:
+the queries that have a mapped view seeing >= 30 % of their depth points (ground truth).
+Every query is localized with the library's ``reloc.evaluate.evaluate``, so the figures are
+``reloc evaluate``'s. Results: a table on stdout, JSON at ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import RESULTS_DIR, print_table, shared_data_dir, write_json
+
+FR1 = "rgbd_dataset_freiburg1_xyz"
+FR3 = "rgbd_dataset_freiburg3_teddy"
+OTHER = {FR1: FR3, FR3: FR1}
+SPARSE_STRIDE = {FR1: 20, FR3: 10}
+HOLDOUT_EVERY = 5
+PROTOCOLS = ("revisit", "sparse", "interleaved")
+MODES = ("index", "exact")
+
+
+def _duration_s(seq_dir: Path) -> float:
+    from reloc.tum import read_file_list
+
+    stamps, _ = read_file_list(seq_dir / "rgb.txt")
+    return float(stamps[-1] - stamps[0])
+
+
+def map_specs(data: Path, protocols: list[str]) -> list[dict[str, Any]]:
+    """One entry per map: protocol, recording, build_map keyword arguments."""
+    specs = []
+    for name in (FR1, FR3):
+        seq = data / "tum" / name
+        if "revisit" in protocols:
+            half = round(_duration_s(seq) / 2, 3)
+            specs.append({"protocol": "revisit", "sequence": name, "phase": 0,
+                          "build": {"range_s": (None, half)},
+                          "cli": f"--range :{half}"})
+        if "sparse" in protocols:
+            n = SPARSE_STRIDE[name]
+            specs.append({"protocol": "sparse", "sequence": name, "phase": 0,
+                          "build": {"stride": n}, "cli": f"--stride {n}"})
+        if "interleaved" in protocols:
+            for k in range(HOLDOUT_EVERY):
+                specs.append({"protocol": "interleaved", "sequence": name, "phase": k,
+                              "build": {"holdout_every": HOLDOUT_EVERY, "holdout_offset": k},
+                              "cli": f"--holdout-every {HOLDOUT_EVERY} --holdout-offset {k}"})
+    return specs
+
+
+def ensure_map(spec: dict[str, Any], data: Path, workdir: Path, orb) -> Path:
+    """Build (or reuse from an earlier run with the same settings) the map of a spec."""
+    from reloc.build import build_map
+
+    key = json.dumps({"seq": spec["sequence"], "build": spec["build"], "orb": orb.to_dict()},
+                     sort_keys=True, default=str)
+    tag = hashlib.sha1(key.encode()).hexdigest()[:10]
+    path = workdir / f"{spec['protocol']}-{spec['sequence']}-{spec['phase']}-{tag}.h5"
+    if not path.is_file():
+        build_map(data / "tum" / spec["sequence"], path, orb=orb, jobs=2, **spec["build"])
+    return path
+
+
+def _row(summary: dict[str, Any], protocol: str, sequence: str, mode: str) -> dict[str, Any]:
+    s = summary
+    te, re_ = s["trans_err_m"], s["rot_err_deg"]
+    ov = s.get("overlap") or {}
+
+    def cm(v):
+        return None if v is None else 100.0 * v
+
+    return {
+        "protocol": protocol, "sequence": sequence.replace("rgbd_dataset_", ""), "mode": mode,
+        "queries": s["n_queries"], "localized": s["n_localized"],
+        **{f"within_{k}": s["within"][k] for k in s["within"]},
+        "median_cm": cm(te["median"]), "p90_cm": cm(te["p90"]), "max_cm": cm(te["max"]),
+        "median_deg": re_["median"], "p90_deg": re_["p90"], "max_deg": re_["max"],
+        "false_accepts": s["n_false_accepts_queries"],
+        "worse_5cm_5deg": s.get("n_accepted_worse_5cm_5deg"),
+        "recall_at_1": s["recall_at_1"], "ceiling": ov.get("n_with_overlapping_view"),
+        "latency_median_ms": s["latency_ms"]["median"], "latency_p95_ms": s["latency_ms"]["p95"],
+        "negatives": (s["negatives"] or {}).get("n"),
+        "negatives_accepted": (s["negatives"] or {}).get("n_accepted"),
+    }
+
+
+def bootstrap_ratio(a: np.ndarray, b: np.ndarray, n: int = 2000,
+                    seed: int = 0) -> tuple[float, float, float]:
+    """median(a) / median(b) (NaN-ignoring) and its 95 % paired bootstrap interval."""
+    rng = np.random.default_rng(seed)
+    ratios = []
+    for _ in range(n):
+        idx = rng.integers(0, len(a), len(a))
+        ratios.append(np.nanmedian(a[idx]) / np.nanmedian(b[idx]))
+    lo, hi = np.percentile(ratios, [2.5, 97.5])
+    return float(np.nanmedian(a) / np.nanmedian(b)), float(lo), float(hi)
+
+
+def _parse_set(items: list[str]) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        k, _, v = item.partition("=")
+        out[k] = json.loads(v) if v[:1] in "[{0123456789-tfn" else v
+        if isinstance(out[k], list):
+            out[k] = tuple(out[k])
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    from benchmarks.common import configure_process
+
+    configure_process()
+    from reloc.evaluate import evaluate, summarize_records
+    from reloc.features import OrbConfig
+    from reloc.localize import LocalizeConfig, load_localizer
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=shared_data_dir())
+    ap.add_argument("--protocols", default=",".join(PROTOCOLS))
+    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a LocalizeConfig field for every query (repeatable)")
+    ap.add_argument("--orb", action="append", default=[], metavar="KEY=VALUE",
+                    help="an OrbConfig field of every map (repeatable)")
+    ap.add_argument("--no-negatives", action="store_true")
+    ap.add_argument("--workdir", type=Path, default=Path(__file__).resolve().parent / ".cache"
+                    / "protocols", help="maps are kept here and reused by later runs")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR / "protocols.json")
+    args = ap.parse_args(argv)
+    protocols = [p for p in args.protocols.split(",") if p]
+    modes = [m for m in args.modes.split(",") if m]
+    overrides = _parse_set(args.set)
+    orb = OrbConfig(**_parse_set(args.orb))
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    ratios: list[dict[str, Any]] = []
+    per_query: dict[str, dict[str, list]] = {}
+    t_start = time.perf_counter()
+    for spec in map_specs(args.data, protocols):
+        path = ensure_map(spec, args.data, args.workdir, orb)
+        seq_dir = args.data / "tum" / spec["sequence"]
+        neg = None
+        if not args.no_negatives and spec["phase"] == 0:
+            neg = args.data / "tum" / OTHER[spec["sequence"]]
+        for mode in modes:
+            config = LocalizeConfig(**{**overrides, "retrieval": mode})
+            loc = load_localizer(path, config)
+            res = evaluate(seq_dir, loc, negatives_dir=neg)
+            key = f"{spec['protocol']}/{spec['sequence']}/{mode}"
+            acc = per_query.setdefault(key, {"queries": [], "negatives": []})
+            acc["queries"] += res.queries
+            acc["negatives"] += res.negatives or []
+            print(f"{key} phase {spec['phase']}: {res.summary['n_localized']}/"
+                  f"{res.summary['n_queries']} localized, within 5cm/5deg "
+                  f"{res.summary['within']['5cm_5deg']:.3f}, 2cm/2deg "
+                  f"{res.summary['within']['2cm_2deg']:.3f}"
+                  + (f", negatives {res.summary['negatives']['n_accepted']}/"
+                     f"{res.summary['negatives']['n']}" if res.summary["negatives"] else ""),
+                  flush=True)
+    for key, acc in per_query.items():
+        protocol, sequence, mode = key.split("/")
+        summary = summarize_records(acc["queries"], acc["negatives"])
+        rows.append(_row(summary, protocol, sequence, mode))
+    for protocol in protocols:
+        for name in (FR1, FR3):
+            ix = per_query.get(f"{protocol}/{name}/index")
+            ex = per_query.get(f"{protocol}/{name}/exact")
+            if not ix or not ex:
+                continue
+            a = np.array([q.trans_err_m if q.localized else np.nan for q in ix["queries"]])
+            b = np.array([q.trans_err_m if q.localized else np.nan for q in ex["queries"]])
+            if np.isfinite(a).any() and np.isfinite(b).any():
+                r, lo, hi = bootstrap_ratio(a, b)
+                ratios.append({"protocol": protocol, "sequence": name.replace("rgbd_dataset_", ""),
+                               "quantity": "median translation error, index / exact",
+                               "ratio": r, "ci95_low": lo, "ci95_high": hi})
+    cols = ["protocol", "sequence", "mode", "queries", "localized", "within_1cm_1deg",
+            "within_2cm_2deg", "within_5cm_5deg", "within_10cm_10deg", "median_cm", "p90_cm",
+            "max_cm", "median_deg", "false_accepts", "worse_5cm_5deg", "recall_at_1", "ceiling",
+            "latency_median_ms", "latency_p95_ms", "negatives", "negatives_accepted"]
+    print()
+    print_table(rows, cols)
+    if ratios:
+        print()
+        print_table(ratios, ["protocol", "sequence", "quantity", "ratio", "ci95_low",
+                             "ci95_high"])
+    write_json(args.out, {
+        "benchmark": "protocols", "protocols": protocols, "modes": modes,
+        "config": dataclasses.asdict(LocalizeConfig(**overrides)), "orb_config": orb.to_dict(),
+        "maps": [{k: v for k, v in s.items() if k != "build"} for s in
+                 map_specs(args.data, protocols)],
+        "rows": rows, "ratios": ratios, "seconds": time.perf_counter() - t_start})
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
