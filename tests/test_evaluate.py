@@ -1,4 +1,4 @@
-"""``reloc evaluate`` / ``reloc demo`` end to end on the shared TUM maps, cross-checked
+"""``reloc evaluate`` end to end on the shared TUM maps, cross-checked
 with evo (a tool nobody here wrote)."""
 
 from __future__ import annotations
@@ -14,8 +14,6 @@ from click.testing import CliRunner
 
 from reloc.errors import EvaluationError
 from reloc.evaluate import (
-    DEMO_MARKER,
-    _prepare_demo_dir,
     evaluate,
     inlier_depths_m,
     select_queries,
@@ -307,36 +305,3 @@ def test_report_folder_rules(tmp_path, fr1_report, monkeypatch):
     with pytest.raises(RuntimeError):
         write_report(result, tmp_path / "half")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["foreign"]  # nothing half-written
-
-
-# ------------------------------------------------------------------------- demo
-
-
-def test_cli_demo(tmp_path):
-    from reloc.cli.main import cli
-
-    out = tmp_path / "demo"
-    res = CliRunner().invoke(cli, ["demo", "--out", str(out), "--frames", "40", "--seed", "1",
-                                   "--retrieval", RETRIEVAL])
-    assert res.exit_code == 0, res.output
-    assert "report" in res.stdout and str(out / "report" / "report.md") in res.stdout
-    s = json.loads((out / "report" / "summary.json").read_text())
-    assert s["n_queries"] == 8 and s["n_localized"] == 8
-    assert s["trans_err_m"]["median"] < 0.005  # noise-free synthetic frames
-    assert s["rot_err_deg"]["median"] < 0.5
-    assert s["n_false_accepts"] == 0 and s["recall_at_1"] == 1.0
-    assert (out / DEMO_MARKER).is_file() and (out / "map.h5").is_file()
-
-
-def test_demo_folder_rules(tmp_path):
-    foreign = tmp_path / "work"
-    foreign.mkdir()
-    (foreign / "thesis.tex").write_text("x")
-    with pytest.raises(EvaluationError, match="not written by reloc demo"):
-        _prepare_demo_dir(foreign)
-    assert (foreign / "thesis.tex").is_file()
-    old = tmp_path / "old-demo"
-    _prepare_demo_dir(old)
-    (old / "stale.txt").write_text("from the last run")
-    _prepare_demo_dir(old)  # an earlier demo's folder is replaced
-    assert sorted(p.name for p in old.iterdir()) == [DEMO_MARKER]
