@@ -13,8 +13,9 @@ import numpy as np
 from reloc.cli.commands import config_from_options, matching_options
 from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
 from reloc.errors import FormatError, ImageError, RelocError
+from reloc.images import IMAGE_SUFFIXES
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
+
 def iter_image_paths(images: tuple[str, ...], from_list: Path | None) -> Iterator[Path]:
     """Paths from arguments (files or folders), ``--from-list FILE`` and ``-`` (stdin)."""
     def expand(p: str) -> Iterator[Path]:

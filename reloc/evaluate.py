@@ -49,7 +49,7 @@ from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import EvaluationError
 from reloc.geometry import quat_xyzw_to_matrix
-from reloc.images import read_depth, read_gray, sample_depth_m
+from reloc.images import IMAGE_SUFFIXES, read_depth, read_gray, sample_depth_m
 from reloc.localize import Localization, LocalizeConfig, Localizer, QueryInput, load_localizer
 from reloc.mapdb import MapData
 from reloc.query import timestamp_from_name
@@ -57,7 +57,6 @@ from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, read_fil
 
 logger = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
 SOURCE_HELDOUT = "heldout"  # queries = the map's held-out frames
 SOURCE_SEQUENCE = "sequence"  # queries = the frames of another folder of the recording
 

@@ -3,6 +3,7 @@
 Colour images are read as 8-bit grayscale (ORB works on intensity). Depth
 images must be single-channel 16-bit PNGs (TUM: 5000 units per metre, 0 = no
 reading); ``depth_to_m`` converts them to float32 metres with NaN for no reading.
+``IMAGE_SUFFIXES`` are the file suffixes taken as images when a folder is listed.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ import numpy as np
 from reloc.errors import ImageError
 
 logger = logging.getLogger(__name__)
+
+#: File name suffixes (lower case) taken as images when a folder is listed.
+IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"})
 
 
 def _read_bytes(path: Path) -> np.ndarray:
