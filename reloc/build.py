@@ -30,7 +30,6 @@ import numpy as np
 from reloc._buildworker import (
     FrameArrays,
     FrameSpec,
-    exit_with_parent,
     frame_arrays,
     ready,
     run_chunk,
@@ -76,10 +75,6 @@ def frame_features(
     return Features(*frame_arrays(root, frame_spec(frame), camera, orb))
 
 
-# kept under their old names (the worker-side code lives in reloc._buildworker)
-_worker_init = worker_init
-_exit_with_parent = exit_with_parent
-
 # Most frames per worker task: a task costs ~1 ms of hand-over (a frame of fr1 ~25 ms)
 _MAX_CHUNK_FRAMES = 8
 # Set in the environment of the worker processes (unless already set): a worker is
@@ -91,7 +86,7 @@ _WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THR
 @contextlib.contextmanager
 def _workers_ignore_sigint() -> Iterator[None]:
     """While worker processes start: they inherit SIGINT ignored, so a Ctrl-C during
-    their start-up (before ``_worker_init``) cannot kill them with a traceback. SIGINT
+    their start-up (before ``worker_init``) cannot kill them with a traceback. SIGINT
     is blocked meanwhile, so one that arrives is delivered to us afterwards."""
     try:
         old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
