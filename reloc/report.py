@@ -26,7 +26,6 @@ is not a reloc report never).
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import math
@@ -34,7 +33,6 @@ import os
 import secrets
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +41,7 @@ import numpy as np
 from reloc._version import __version__
 from reloc.errors import EvaluationError
 from reloc.evaluate import EvaluationResult, QueryRecord
+from reloc.fsutil import swap_into_place
 from reloc.metrics import STAGES, WITHIN_THRESHOLDS, as_float
 from reloc.tum import write_trajectory
 
@@ -456,7 +455,7 @@ def write_report(result: EvaluationResult, out_dir: str | Path, *, overwrite: bo
             plot_latency(result, tmp / "latency.png")
         (tmp / "report.md").write_text(report_markdown(result, plots), encoding="utf-8")
         (tmp / "summary.json").write_text(summary_json(result), encoding="utf-8")
-        _swap_into_place(tmp, out_dir)
+        swap_into_place(tmp, out_dir)
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, OSError):
@@ -464,19 +463,3 @@ def write_report(result: EvaluationResult, out_dir: str | Path, *, overwrite: bo
                                   where=out_dir) from exc
         raise
     return out_dir
-
-
-def _swap_into_place(tmp: Path, out_dir: Path) -> None:
-    if not out_dir.exists():
-        tmp.rename(out_dir)
-        return
-    trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=tmp.parent))
-    out_dir.rename(trash / "old")
-    try:
-        tmp.rename(out_dir)
-    except OSError:
-        (trash / "old").rename(out_dir)  # put the previous report back
-        with contextlib.suppress(OSError):
-            trash.rmdir()
-        raise
-    shutil.rmtree(trash, ignore_errors=True)

@@ -86,6 +86,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from reloc.errors import CameraError, RelocError, SequenceError
+from reloc.fsutil import swap_into_place
 
 __all__ = [
     "DEPTH_FACTOR",
@@ -911,19 +912,8 @@ def synthesize_sequence(
             lines += [f"{n} {kind}/{n}.png\n" for n in names]
             (tmp / f"{kind}.txt").write_text("".join(lines))
 
-        if out_dir.exists():
-            # Checked above: empty, or (overwrite) a previous sequence.
-            trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".old", dir=parent))
-            out_dir.rename(trash / "old")
-            try:
-                tmp.rename(out_dir)
-            except OSError:
-                (trash / "old").rename(out_dir)  # put the previous folder back
-                trash.rmdir()
-                raise
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            tmp.rename(out_dir)
+        # Checked above: out_dir is absent, empty, or (overwrite) a previous sequence.
+        swap_into_place(tmp, out_dir)
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         raise SequenceError(f"cannot write sequence: {exc}", where=out_dir) from exc
