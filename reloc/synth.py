@@ -87,6 +87,7 @@ from scipy.spatial.transform import Rotation
 
 from reloc.errors import CameraError, RelocError, SequenceError
 from reloc.fsutil import swap_into_place
+from reloc.geometry import matrix_to_quat_xyzw
 
 __all__ = [
     "DEPTH_FACTOR",
@@ -759,12 +760,6 @@ def _camera_yaml(fx: float, fy: float, cx: float, cy: float, width: int, height:
     )
 
 
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions (x, y, z, w) with w >= 0, shape (N, 4)."""
-    q = Rotation.from_matrix(R).as_quat()
-    return np.where(q[:, 3:4] < 0, -q, q)
-
-
 def _write_png(path: Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", image)
     if not ok:
@@ -869,7 +864,7 @@ def synthesize_sequence(
     gt_names = [f"{k / GT_RATE_HZ:.4f}" for k in range(k0, k1 + 1)]
     gt_ts = np.array([float(s) for s in gt_names])
     R_gt, t_gt = camera_poses(gt_ts, seed)
-    q_gt = _quat_xyzw(R_gt)
+    q_gt = np.stack([matrix_to_quat_xyzw(R) for R in R_gt])  # w >= 0
 
     scene = make_scene(seed)
 
