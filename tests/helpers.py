@@ -1,4 +1,5 @@
-"""Helpers of the robustness tests: small sequence folders, broken files, CLI runs.
+"""Helpers of the tests: small sequence folders, broken files, CLI runs, and TUM files
+read and ground truth interpolated without reloc (references for the pipeline's output).
 
 A "mini sequence" is a few frames of a real TUM sequence *copied* (never linked:
 tests overwrite files in it) into a temporary folder, with rgb.txt, depth.txt and
@@ -66,6 +67,44 @@ def write_png(path: Path, image: np.ndarray) -> Path:
     assert ok
     path.write_bytes(buf.tobytes())
     return path
+
+
+# ---------------------------------------------------------------- references
+# Reading TUM files and interpolating ground truth written out here, sharing no code
+# with reloc, for tests that check the pipeline against an independent reference.
+
+
+def tum_rows(path: Path) -> list[list[str]]:
+    """The data rows of a TUM text file (rgb.txt, depth.txt, groundtruth.txt), split."""
+    return [ln.split() for ln in path.read_text().splitlines()
+            if ln.strip() and not ln.startswith("#")]
+
+
+def nearest_depth_file(seq_dir: Path, t: float) -> str:
+    """The depth image of depth.txt whose timestamp is nearest to ``t``."""
+    rows = tum_rows(seq_dir / "depth.txt")
+    return min(rows, key=lambda r: abs(float(r[0]) - t))[1]
+
+
+def gt_pose_at(gt: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """R_world_cam (3, 3), t_world_cam (3,) at time ``t`` from groundtruth.txt rows
+    (N, 8): linear translation and quaternion slerp between the bracketing samples."""
+    from scipy.spatial.transform import Rotation
+
+    i = int(np.searchsorted(gt[:, 0], t, side="right")) - 1
+    assert 0 <= i < len(gt) - 1 and gt[i + 1, 0] - gt[i, 0] < 0.1
+    f = (t - gt[i, 0]) / (gt[i + 1, 0] - gt[i, 0])
+    position = (1 - f) * gt[i, 1:4] + f * gt[i + 1, 1:4]
+    q0 = gt[i, 4:8] / np.linalg.norm(gt[i, 4:8])
+    q1 = gt[i + 1, 4:8] / np.linalg.norm(gt[i + 1, 4:8])
+    if q0 @ q1 < 0:
+        q1 = -q1
+    angle = np.arccos(np.clip(q0 @ q1, -1.0, 1.0))
+    if angle < 1e-12:
+        q = q0
+    else:
+        q = (np.sin((1 - f) * angle) * q0 + np.sin(f * angle) * q1) / np.sin(angle)
+    return Rotation.from_quat(q / np.linalg.norm(q)).as_matrix(), position
 
 
 def run_cli(*args: str, input: str | bytes | None = None) -> Result:

@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import gt_pose_at, nearest_depth_file, tum_rows
 
 from reloc.cli.main import cli
 from reloc.mapdb import read_map
@@ -42,28 +43,57 @@ def test_frame_counts_match_the_lists(built):
     assert data.camera.name == ("fr1" if "freiburg1" in str(seq_dir) else "fr3")
 
 
-def test_points_reproject_to_their_keypoints(built):
-    _, path, _ = built
-    data = read_map(path)
-    f = data.features
-    valid = np.isfinite(f.depth_m)
-    assert valid.mean() > 0.5
-    pc = f.points_cam[valid].astype(np.float64)
-    K = data.camera.K
-    u = pc[:, 0] / pc[:, 2] * K[0, 0] + K[0, 2]
-    v = pc[:, 1] / pc[:, 2] * K[1, 1] + K[1, 2]
-    err = np.hypot(u - f.keypoints_undist[valid, 0], v - f.keypoints_undist[valid, 1])
-    assert err.max() < 0.5
-    np.testing.assert_allclose(pc[:, 2], f.depth_m[valid], rtol=1e-6)
-    # world points are the camera points moved by the frame pose
-    from scipy.spatial.transform import Rotation
+# The TUM calibration of the colour cameras (vision.in.tum.de, "Intrinsic Camera
+# Calibration of the Kinect"): fx fy cx cy, then k1 k2 p1 p2 k3. Typed here, not taken
+# from reloc.camera, so that the reference below shares nothing with the pipeline.
+TUM_CALIBRATION = {
+    "fr1": ((517.3, 516.5, 318.6, 255.3), (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
+    "fr3": ((535.4, 539.2, 320.1, 247.6), (0.0, 0.0, 0.0, 0.0, 0.0)),
+}
 
-    frame = data.feature_frame
-    for fi in (0, data.n_frames - 1):
-        sel = (frame == fi) & valid
-        pose = data.frames.t_world_cam[fi]
-        world = Rotation.from_quat(pose[3:]).apply(f.points_cam[sel].astype(np.float64)) + pose[:3]
-        np.testing.assert_allclose(world, f.points_world[sel], atol=1e-5)
+
+def test_points_match_an_independent_back_projection(built):
+    """Undistorted keypoints, depths, camera and world points of the map against a
+    reference computed here from the raw files: the raw keypoint undistorted by
+    cv2.undistortPoints with TUM's calibration, the depth PNG read with cv2 at that pixel
+    (/5000), the depth frame associated and the ground truth interpolated by hand."""
+    seq_dir, path, _ = built
+    data = read_map(path)
+    f, off = data.features, data.feature_offsets
+    assert np.isfinite(f.depth_m).mean() > 0.5
+    fx, fy, cx, cy = TUM_CALIBRATION[data.camera.name][0]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    dist = np.array(TUM_CALIBRATION[data.camera.name][1])
+    rgb_time = {name: float(t) for t, name in tum_rows(seq_dir / "rgb.txt")}
+    gt = np.array(tum_rows(seq_dir / "groundtruth.txt"), dtype=np.float64)
+    n_checked = 0
+    for fi in np.linspace(0, data.n_frames - 1, 6).round().astype(int):
+        t = rgb_time[data.frames.rgb[fi]]
+        depth_name = nearest_depth_file(seq_dir, t)
+        assert data.frames.depth[fi] == depth_name
+        depth = cv2.imread(str(seq_dir / depth_name), cv2.IMREAD_UNCHANGED)
+        assert depth.dtype == np.uint16
+        sl = slice(off[fi], off[fi + 1])
+        has_point = np.isfinite(f.points_world[sl, 0])
+        assert has_point.mean() > 0.4
+        px = f.keypoints[sl, :2].astype(np.float64)[has_point]
+        col, row = np.rint(px[:, 0]).astype(int), np.rint(px[:, 1]).astype(int)
+        z = depth[row, col].astype(np.float64) / 5000.0
+        assert (z > 0).all()  # a map point only where the depth image has a reading
+        xy = cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+        np.testing.assert_allclose(f.keypoints_undist[sl][has_point], xy * [fx, fy] + [cx, cy],
+                                   atol=0.01)  # pixels
+        points_cam = np.column_stack([xy * z[:, None], z])
+        R_wc, t_wc = gt_pose_at(gt, t)
+        points_world = points_cam @ R_wc.T + t_wc
+        # The map stores float32 (~5e-7 m at 4 m): they agree to that. 0.1 mm leaves room
+        # for another undistortion solver, and still catches the ground truth taken 3 ms
+        # off (1.3 mm on fr1) or the distortion left out (3 cm).
+        np.testing.assert_allclose(f.depth_m[sl][has_point], z, atol=1e-6)
+        np.testing.assert_allclose(f.points_cam[sl][has_point], points_cam, atol=1e-4)
+        np.testing.assert_allclose(f.points_world[sl][has_point], points_world, atol=1e-4)
+        n_checked += len(px)
+    assert n_checked > 1500
 
 
 def test_summary_and_info(built):
