@@ -8,16 +8,14 @@ import json
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from helpers import gt_pose_at, nearest_depth_file, tum_rows
 
 from reloc.errors import EvaluationError
-from reloc.evaluate import (
-    evaluate,
-    inlier_depths_m,
-    select_queries,
-)
+from reloc.evaluate import evaluate, select_queries
 from reloc.localize import LocalizeConfig
 from reloc.report import MARKER, PLOTS, write_report
 from reloc.tum import interpolate_poses, load_sequence, read_trajectory
@@ -80,7 +78,7 @@ def _check_accuracy(s: dict) -> None:
 # ------------------------------------------------------------------------- fr1
 
 
-def test_fr1_accuracy(fr1_report, fr1_map, fr1_localizer):
+def test_fr1_accuracy(fr1_report, fr1_map, fr1_localizer, fr1_dir):
     result, _ = fr1_report
     result_map = fr1_localizer.data
     s = result.summary
@@ -98,14 +96,48 @@ def test_fr1_accuracy(fr1_report, fr1_map, fr1_localizer):
     assert s["distance_err_m"]["median"] < 0.03
     assert s["distance_err_m"]["p90"] < 0.10
     assert s["homography_rot_err_deg"]["n"] > 0 and s["essential_rot_err_deg"]["n"] > 0
-    for q in result.localized:  # our errors agree with the pipeline's own gt block
-        assert q.trans_err_m == pytest.approx(q.result.gt["trans_err_m"], abs=1e-9)
-        assert q.rot_err_deg == pytest.approx(q.result.gt["rot_err_deg"], abs=1e-6)
-        assert q.result.distance_source == "map_points"
-        # the per-point depths behind the distance error are the pipeline's distance_m
-        assert np.median(inlier_depths_m(result_map, q.result)) == pytest.approx(
-            q.result.distance_m, abs=1e-6)
-        assert q.distance_n > 0 and q.distance_ref_m > 0
+    _check_against_raw_files(result, result_map, fr1_dir)
+
+
+def _check_against_raw_files(result, data, seq_dir: Path) -> None:
+    """Errors and distances of the localized queries against references computed here:
+    ground truth interpolated by hand from groundtruth.txt, the query's depth PNG read
+    with cv2 at the inlier keypoints (raw, /5000; no edge rejection)."""
+    from scipy.spatial.transform import Rotation
+
+    gt = np.array(tum_rows(seq_dir / "groundtruth.txt"), dtype=np.float64)
+    to_measured, ref_to_measured = [], []
+    for q in result.localized:
+        r = q.result
+        R_gt, c_gt = gt_pose_at(gt, q.timestamp_s)
+        est = np.asarray(r.t_world_cam, np.float64)
+        R_est = Rotation.from_quat(est[3:7]).as_matrix()
+        dc = float(np.linalg.norm(est[:3] - c_gt))
+        angle = float(np.arccos(np.clip((np.trace(R_est.T @ R_gt) - 1) / 2, -1.0, 1.0)))
+        assert q.trans_err_m == pytest.approx(dc, abs=1e-6)
+        assert q.rot_err_deg == pytest.approx(np.degrees(angle), abs=1e-4)
+        # distance_m, estimated without the query's depth: the median depth of the inlier
+        # map points in the estimated camera. Seen from the true camera instead, each
+        # point's depth moves by at most |dc| + |X - c| * angle, and so does the median.
+        assert r.distance_source == "map_points"
+        X = np.asarray(data.features.points_world[r.inlier_pairs[:, 1]], np.float64)
+        depth_from_gt = ((X - c_gt) @ R_gt)[:, 2]
+        bound = dc + np.linalg.norm(X - c_gt, axis=1).max() * angle + 1e-4  # float32 points
+        assert abs(r.distance_m - np.median(depth_from_gt)) <= bound
+        # what the query's own depth image measures at the inlier keypoints
+        assert q.depth == nearest_depth_file(seq_dir, q.timestamp_s)
+        depth = cv2.imread(str(seq_dir / q.depth), cv2.IMREAD_UNCHANGED)
+        px = np.rint(r.query_keypoints_px[r.inlier_pairs[:, 0]]).astype(int)
+        measured = depth[px[:, 1], px[:, 0]].astype(np.float64) / 5000.0
+        measured = measured[measured > 0]
+        assert 0 < q.distance_n <= len(measured)  # the reference drops depth edges too
+        assert measured.min() <= q.distance_ref_m <= measured.max()
+        to_measured.append(abs(r.distance_m - np.median(measured)))
+        ref_to_measured.append(abs(q.distance_ref_m - np.median(measured)))
+    # medians over different point sets (edges, layers) can differ by decimetres on a
+    # query; over the queries they agree to about a centimetre on fr1_xyz
+    assert np.median(to_measured) < 0.03
+    assert np.median(ref_to_measured) < 0.02
 
 
 def test_fr1_report_files(fr1_report):
