@@ -4,7 +4,7 @@ import io
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from reloc.errors import FormatError, SequenceError
 from reloc.tum import (
@@ -102,14 +102,56 @@ def test_interpolation_against_hand_computed_pose():
     np.testing.assert_allclose(poses[1, :3], [1, 2, -1])
 
 
-def test_interpolation_matches_scipy_slerp_for_general_rotations():
-    rng = np.random.default_rng(3)
-    rv = rng.normal(size=(2, 3))
-    traj = _traj([10.0, 10.015], rng.normal(size=(2, 3)), rv)
-    poses, valid = interpolate_poses(traj, np.array([10.006]), 0.02)
-    ref = Slerp([10.0, 10.015], Rotation.from_rotvec(rv))([10.006])
-    err = (Rotation.from_quat(poses[0, 3:]) * ref.inv()).magnitude()
-    assert valid[0] and err[0] < 1e-9
+def _quat_about(axis, angle) -> np.ndarray:
+    """(x, y, z, w) of the rotation by ``angle`` rad about ``axis``."""
+    n = np.asarray(axis, float) / np.linalg.norm(axis)
+    return np.r_[n * np.sin(angle / 2), np.cos(angle / 2)]
+
+
+def _quat_mul(a, b) -> np.ndarray:
+    """Hamilton product a * b of (x, y, z, w) quaternions."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
+
+
+def _matrix_of_quat(q) -> np.ndarray:
+    x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _rodrigues(axis, angle) -> np.ndarray:
+    n = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -n[2], n[1]], [n[2], 0, -n[0]], [-n[1], n[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_interpolation_of_a_general_rotation_against_hand_computed_poses():
+    """From R0 (not the identity) to R0 * rot(n, 2.5 rad) about a tilted axis n, slerp
+    at fraction f is R0 * rot(n, f * 2.5 rad); the translation is linear. The second
+    sample is stored as -q (the other hemisphere): the interpolation must still take
+    the short way, and keep the sign of the earlier sample."""
+    n, angle = np.array([0.3, -0.5, 0.8]), 2.5
+    q0 = _quat_about([1.0, 2.0, -0.5], 0.7)
+    q1 = -_quat_mul(q0, _quat_about(n, angle))
+    assert q0 @ q1 < 0  # really stored in the other hemisphere
+    p0, p1 = np.array([0.4, -1.0, 2.0]), np.array([1.0, 0.5, 1.7])
+    t0, t1 = 10.0, 10.016
+    traj = Trajectory(np.array([t0, t1]), np.stack([p0, p1]), np.stack([q0, q1]))
+    fractions = np.array([0.125, 0.375, 0.5, 0.8])
+    poses, valid = interpolate_poses(traj, t0 + fractions * (t1 - t0), 0.02)
+    assert valid.all()
+    for f, pose in zip(fractions, poses, strict=True):
+        np.testing.assert_allclose(pose[:3], p0 + f * (p1 - p0), atol=1e-12)
+        expected = _matrix_of_quat(q0) @ _rodrigues(n, f * angle)
+        np.testing.assert_allclose(_matrix_of_quat(pose[3:]), expected, atol=1e-9)
+        assert np.linalg.norm(pose[3:]) == pytest.approx(1.0, abs=1e-12)
+        assert pose[3:] @ q0 > 0
 
 
 def test_interpolation_needs_both_neighbours_within_tolerance():
