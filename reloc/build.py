@@ -167,7 +167,7 @@ _WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THR
 @contextlib.contextmanager
 def _workers_ignore_sigint() -> Iterator[None]:
     """While worker processes start: they inherit SIGINT ignored, so a Ctrl-C during
-    their start-up (before ``_worker_init``) cannot kill them with a traceback. SIGINT
+    their start-up (before ``worker_init``) cannot kill them with a traceback. SIGINT
     is blocked meanwhile, so one that arrives is delivered to us afterwards."""
     try:
         old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})

@@ -49,7 +49,7 @@ from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import EvaluationError
 from reloc.geometry import camera_to_world, pose_errors, quat_angle_deg, world_to_camera
-from reloc.images import read_depth, read_gray, sample_depth_m
+from reloc.images import IMAGE_SUFFIXES, read_depth, read_gray, sample_depth_m
 from reloc.localize import (
     Localization,
     LocalizeConfig,
@@ -64,7 +64,6 @@ from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, read_fil
 
 logger = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"}
 SOURCE_HELDOUT = "heldout"  # queries = the map's held-out frames
 SOURCE_SEQUENCE = "sequence"  # queries = the frames of another folder of the recording
 
@@ -563,101 +562,3 @@ def evaluate(
         sequence_dir=seq.root, sequence_name=seq.name,
         map_positions_xyz=np.asarray(data.frames.t_world_cam[:, :3], np.float64),
     )
-
-
-# ---------------------------------------------------------------------------- demo
-
-DEMO_MARKER = ".reloc-demo"
-
-
-@dataclass
-class DemoResult:
-    """What ``run_demo`` wrote and measured."""
-
-    out_dir: Path
-    sequence_dir: Path
-    map_path: Path
-    report_dir: Path
-    holdout_every: int
-    result: EvaluationResult
-    seconds: float
-
-
-def _ordinal(n: int) -> str:
-    """1st, 2nd, 3rd, 4th, ..., 11th, 12th, 13th, 21st."""
-    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
-    return f"{n}{suffix}"
-
-
-def _prepare_demo_dir(out_dir: Path) -> None:
-    """Create ``out_dir``, replacing an earlier demo's output; refuse anything else."""
-    import shutil
-
-    if out_dir.exists() or out_dir.is_symlink():
-        if not out_dir.is_dir() or out_dir.is_symlink():
-            raise EvaluationError("exists and is not a folder", where=out_dir)
-        if any(out_dir.iterdir()):
-            if not (out_dir / DEMO_MARKER).is_file():
-                raise EvaluationError(
-                    "folder exists and was not written by reloc demo; refusing to replace it",
-                    where=out_dir, hint="pass --out with a new folder")
-            shutil.rmtree(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / DEMO_MARKER).write_text(
-            "written by reloc demo; the whole folder is replaced by the next demo run\n",
-            encoding="utf-8")
-    except OSError as exc:
-        raise EvaluationError(f"cannot create folder: {exc.strerror or exc}",
-                              where=out_dir) from exc
-
-
-def run_demo(
-    out_dir: str | Path = "reloc-demo",
-    *,
-    seed: int = 0,
-    n_frames: int = 100,
-    holdout_every: int = 5,
-    config: LocalizeConfig | None = None,
-    progress: Callable[[Iterable], Iterable] | None = None,
-    plots: bool = True,
-    notify: Callable[[str], None] | None = None,
-) -> DemoResult:
-    """The whole job on a synthetic sequence: synthesize ``n_frames`` (seed ``seed``)
-    into ``out_dir/synthetic_room``, build ``out_dir/map.h5`` with every
-    ``holdout_every``-th frame held out, evaluate those frames and write the report to
-    ``out_dir/report``. ``out_dir`` belongs to the demo: a previous demo's folder
-    (marked by ``.reloc-demo``) is replaced, any other non-empty folder is refused.
-    notify: called with a line of text before each step (e.g. to print it)."""
-    from reloc.build import build_map, default_jobs
-    from reloc.report import write_report
-    from reloc.synth import synthesize_sequence
-
-    t0 = time.perf_counter()
-    out_dir = Path(out_dir)
-    config = config or LocalizeConfig()
-    if n_frames < 2 * holdout_every:
-        raise EvaluationError(f"the demo needs at least {2 * holdout_every} frames",
-                              where="--frames")
-    say = notify or (lambda text: None)
-    _prepare_demo_dir(out_dir)
-    seq_dir = out_dir / "synthetic_room"
-    map_path = out_dir / "map.h5"
-    report_dir = out_dir / "report"
-    say(f"synthesizing {n_frames} frames (seed {seed}) into {seq_dir}")
-    synthesize_sequence(seq_dir, n_frames=n_frames, seed=seed)
-    index_kind = "none"
-    if config.retrieval == "index":
-        from reloc.index import DEFAULT_INDEX
-
-        index_kind = DEFAULT_INDEX
-    say(f"building {map_path}, every {_ordinal(holdout_every)} frame held out")
-    build_map(seq_dir, map_path, holdout_every=holdout_every, holdout_offset=0,
-              jobs=min(default_jobs(), 4), index=index_kind)
-    say("localizing the held-out frames")
-    result = evaluate(seq_dir, map_path, config=config, progress=progress)
-    say(f"writing {report_dir}")
-    write_report(result, report_dir, plots=plots)
-    return DemoResult(out_dir=out_dir, sequence_dir=seq_dir, map_path=map_path,
-                      report_dir=report_dir, holdout_every=holdout_every, result=result,
-                      seconds=time.perf_counter() - t0)
