@@ -14,6 +14,8 @@ Presets ``fr1``, ``fr2`` and ``fr3`` carry the intrinsics TUM publishes for its
 three Kinects (fr3 images are already undistorted, so its distortion is zero).
 ``resolve_camera`` picks one from a ``rgbd_dataset_freiburgN_*`` folder name, a
 ``camera.yaml`` inside the sequence folder, or an explicit ``--camera`` value.
+Camera files (ORB-SLAM2, ORB-SLAM3 or OpenCV calibration layout) are read with
+``cv2.FileStorage``; ``parse_camera_yaml`` lists the keys.
 """
 
 from __future__ import annotations
@@ -154,57 +156,303 @@ PRESETS: dict[str, Camera] = {
                   640, 480, DEFAULT_DEPTH_SCALE, "fr3"),
 }
 
-_YAML_KEYS = {
-    "Camera.fx": "fx", "Camera.fy": "fy", "Camera.cx": "cx", "Camera.cy": "cy",
-    "Camera.k1": "k1", "Camera.k2": "k2", "Camera.p1": "p1", "Camera.p2": "p2",
-    "Camera.k3": "k3", "Camera.width": "width", "Camera.height": "height",
-    "DepthMapFactor": "depth_scale",
-}
-_YAML_LINE = re.compile(r"^\s*([A-Za-z_][\w.]*)\s*:\s*(.*?)\s*$")
+# -------------------------------------------------------------------------- camera files
+
+_HINT_KEYS = ("a camera file needs Camera.fx, fy, cx, cy (ORB-SLAM2), Camera1.fx, fy, cx, cy "
+              "with Camera.type \"PinHole\" (ORB-SLAM3) or camera_matrix (OpenCV calibration)")
+_HINT_SYNTAX = "expected an OpenCV FileStorage file: YAML, or OpenCV's XML or JSON"
+_INTRINSICS = ("fx", "fy", "cx", "cy")
+_DIST = ("k1", "k2", "p1", "p2", "k3")
+# the sizes OpenCV's calibrateCamera writes: (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]])
+_OPENCV_DIST_SIZES = (4, 5, 8, 12, 14)
+_ROS_DIST_MODELS = ("plumb_bob", "rational_polynomial")
+_PARSE_LINE = re.compile(r"\((\d+)\):\s")
+
+
+class _CameraFile:
+    """A camera file read by ``cv2.FileStorage`` (YAML, or OpenCV's XML / JSON).
+
+    The values come from FileStorage only; the text is kept to name the line of a
+    key in error messages.
+    """
+
+    def __init__(self, text: str, source: str):
+        self.text, self.source = text.lstrip("\ufeff"), source
+        body, shift = _with_yaml_header(self.text)
+        flags = cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY
+        try:
+            self._fs = cv2.FileStorage(body, flags)
+            root = self._fs.root()
+            keys = list(root.keys()) if root.isMap() else []
+        except (cv2.error, SystemError, UnicodeError) as exc:
+            raise _storage_error(exc, source, shift) from None
+        if not root.isMap() and not root.isNone():
+            raise FormatError("expected 'key: value' pairs at the top level", where=source,
+                              hint=_HINT_KEYS)
+        seen: set[str] = set()
+        for key in keys:
+            if key in seen:
+                lines = self._lines(key)
+                at = f" (lines {', '.join(map(str, lines))})" if len(lines) > 1 else ""
+                raise FormatError(f"{key} is given more than once{at}",
+                                  where=f"{source}:{lines[-1]}" if lines else source)
+            seen.add(key)
+        self.keys = seen
+
+    def _lines(self, key: str) -> list[int]:
+        """Line numbers where ``key`` is defined (YAML ``key:``, JSON ``"key":``, XML ``<key>``)."""
+        k = re.escape(key)
+        pattern = re.compile(rf"^\s*(?:[\"']?{k}[\"']?\s*:|<{k}[\s>/])")
+        return [n for n, line in enumerate(self.text.splitlines(), start=1)
+                if pattern.match(line)]
+
+    def where(self, key: str) -> str:
+        """``file:line`` of ``key``, or the file when the line cannot be told."""
+        lines = self._lines(key)
+        return f"{self.source}:{lines[0]}" if lines else self.source
+
+    def node(self, key: str):
+        return self._fs.getNode(key)
+
+    def number(self, key: str) -> float | None:
+        """The finite number at ``key``; None when the key is absent."""
+        if key not in self.keys:
+            return None
+        node = self.node(key)
+        if node.isInt() or node.isReal():
+            value = float(node.real())
+        elif node.isString():
+            token = node.string()
+            try:
+                value = float(token)
+            except ValueError:
+                raise FormatError(f"{key} is not a number: {token!r}",
+                                  where=self.where(key)) from None
+        else:
+            raise FormatError(f"{key} is not a number but {_node_kind(node)}",
+                              where=self.where(key))
+        if not math.isfinite(value):
+            raise FormatError(f"{key} is not finite: {value}", where=self.where(key))
+        return value
+
+    def string(self, key: str) -> str | None:
+        if key not in self.keys:
+            return None
+        node = self.node(key)
+        if not node.isString():
+            raise FormatError(f"{key} must be a string, not {_node_kind(node)}",
+                              where=self.where(key))
+        return node.string()
+
+    def matrix(self, key: str) -> np.ndarray:
+        """An ``!!opencv-matrix`` (or a ROS-style ``{rows, cols, data}`` map) as float64."""
+        node, where = self.node(key), self.where(key)
+        shape_hint = f"{key} must be an !!opencv-matrix with rows, cols and data"
+        if not node.isMap():
+            raise FormatError(f"{shape_hint}, not {_node_kind(node)}", where=where)
+        dims = []
+        for part in ("rows", "cols"):
+            sub = node.getNode(part)
+            if not sub.isInt() or sub.real() < 1:
+                raise FormatError(f"{key}: {part} must be a positive integer", where=where)
+            dims.append(int(sub.real()))
+        data = node.getNode("data")
+        if not data.isSeq():
+            raise FormatError(f"{key}: data must be a list of numbers", where=where)
+        values = []
+        for i in range(data.size()):
+            item = data.at(i)
+            if not (item.isInt() or item.isReal()):
+                shown = repr(item.string()) if item.isString() else _node_kind(item)
+                raise FormatError(f"{key}: data[{i}] is not a number: {shown}", where=where)
+            values.append(float(item.real()))
+        rows, cols = dims
+        if len(values) != rows * cols:
+            raise FormatError(f"{key}: {len(values)} data values for a {rows}x{cols} matrix",
+                              where=where)
+        if not all(math.isfinite(v) for v in values):
+            raise FormatError(f"{key} holds a non-finite value", where=where)
+        return np.asarray(values, np.float64).reshape(rows, cols)
+
+
+def _with_yaml_header(text: str) -> tuple[str, int]:
+    """Text for FileStorage and how many lines were put in front of it.
+
+    Some OpenCV versions read YAML from memory only after a ``%YAML`` directive;
+    it is added when the first line with content is not one (nor XML or JSON).
+    """
+    for line in text.splitlines():
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        if stripped.startswith(("%", "<", "{")):
+            return text, 0
+        break
+    return "%YAML:1.0\n" + text, 1
+
+
+def _storage_error(exc: BaseException, source: str, shift: int) -> FormatError:
+    """One clean line from what FileStorage raised (it may be wrapped in a SystemError)."""
+    if isinstance(exc, UnicodeError):
+        return FormatError("not valid text for OpenCV's FileStorage", where=source)
+    cause = exc.__cause__ if isinstance(exc, SystemError) and exc.__cause__ else exc
+    text = " ".join(str(cause).split())
+    text = text.split(" error: ", 1)[-1]  # drop "OpenCV(x.y) path/file.cpp:N:"
+    text = re.sub(r"^\(-?\d+:[^)]*\)\s*", "", text)  # and "(-212:Parsing error)"
+    # a parse error reads "<name>(LINE): what" (OpenCV 5 puts it in the function name,
+    # OpenCV 4 before "in function '...'"); <name> may be the buffer itself: take the last
+    found = list(_PARSE_LINE.finditer(text))
+    if found:
+        m = found[-1]
+        what = re.sub(r"(?:'|\s+in function\s+'[^']*')\s*$", "", text[m.end():]).strip()
+        lineno = max(1, int(m.group(1)) - shift)
+        return FormatError(f"cannot parse: {what or 'syntax error'}",
+                           where=f"{source}:{lineno}", hint=_HINT_SYNTAX)
+    if len(text) > 200:
+        text = text[:197] + "..."
+    return FormatError(f"cannot parse (OpenCV: {text})", where=source, hint=_HINT_SYNTAX)
+
+
+def _node_kind(node) -> str:
+    if node.isMap():
+        return "a map"
+    if node.isSeq():
+        return "a list"
+    if node.isNone():
+        return "empty"
+    return "a string" if node.isString() else "a number"
+
+
+def _integer(doc: _CameraFile, key: str, pair: str, default: int) -> int:
+    value = doc.number(key)
+    if value is None:
+        return default
+    if value != int(value):
+        raise FormatError(f"{pair} must be integers: {key} is {value}", where=doc.where(key))
+    return int(value)
+
+
+def _depth_scale(doc: _CameraFile) -> float:
+    given = [k for k in ("DepthMapFactor", "RGBD.DepthMapFactor") if k in doc.keys]
+    if len(given) == 2:
+        raise FormatError("both DepthMapFactor (ORB-SLAM2) and RGBD.DepthMapFactor (ORB-SLAM3) "
+                          "are given", where=doc.where(given[1]), hint="keep one")
+    value = doc.number(given[0]) if given else None
+    return DEFAULT_DEPTH_SCALE if value is None else value
+
+
+def _orbslam_values(doc: _CameraFile) -> dict:
+    """ORB-SLAM2 (``Camera.fx``) or ORB-SLAM3 (``Camera1.fx``, ``Camera.type``) keys."""
+    orb3 = "File.version" in doc.keys or any(k.startswith("Camera1.") for k in doc.keys)
+    prefix = "Camera1." if orb3 else "Camera."
+    if orb3:
+        old = [f"Camera.{k}" for k in (*_INTRINSICS, *_DIST) if f"Camera.{k}" in doc.keys]
+        if old:
+            raise FormatError(f"{old[0]} (ORB-SLAM2) in a file with ORB-SLAM3 Camera1.* keys",
+                              where=doc.where(old[0]), hint=f"write it as Camera1.{old[0][7:]}")
+    cam_type = doc.string("Camera.type")
+    if cam_type not in (None, "PinHole", "Rectified"):
+        raise CameraError(f"Camera.type {cam_type!r} is not supported",
+                          where=doc.where("Camera.type"),
+                          hint="reloc models pinhole cameras with OpenCV distortion k1 k2 p1 p2 "
+                          "k3: Camera.type \"PinHole\" or \"Rectified\"")
+    for key in ("Camera.newWidth", "Camera.newHeight"):
+        if key in doc.keys:
+            raise CameraError(f"{key}: resizing the images is not supported",
+                              where=doc.where(key), hint="give the intrinsics of the images "
+                              "as they are stored, without Camera.newWidth/newHeight")
+    missing = [prefix + k for k in _INTRINSICS if prefix + k not in doc.keys]
+    if missing:
+        raise FormatError("missing " + ", ".join(missing), where=doc.source, hint=_HINT_KEYS)
+    values = {k: doc.number(prefix + k) for k in _INTRINSICS}
+    dist_keys = [prefix + k for k in _DIST if prefix + k in doc.keys]
+    if cam_type == "Rectified" and dist_keys:
+        # ORB-SLAM3 ignores distortion of a "Rectified" camera; reloc does not guess
+        raise CameraError(f"{dist_keys[0]} is given for a Camera.type \"Rectified\" camera, "
+                          "whose images are undistorted", where=doc.where(dist_keys[0]),
+                          hint="use Camera.type \"PinHole\" for a distorted camera, or "
+                          "remove the distortion keys")
+    values["dist"] = tuple(doc.number(prefix + k) or 0.0 for k in _DIST)
+    values["width"] = _integer(doc, "Camera.width", "Camera.width/height", 640)
+    values["height"] = _integer(doc, "Camera.height", "Camera.width/height", 480)
+    return values
+
+
+def _opencv_values(doc: _CameraFile) -> dict:
+    """An OpenCV calibration file: ``camera_matrix``, ``distortion_coefficients``,
+    ``image_width``, ``image_height`` (also ROS camera_info YAML)."""
+    for key in sorted(doc.keys):
+        if key.startswith(("Camera.", "Camera1.")) and key.split(".", 1)[1] in (
+                *_INTRINSICS, *_DIST):
+            raise FormatError(f"{key} (ORB-SLAM) in a file with an OpenCV camera_matrix",
+                              where=doc.where(key), hint="give the camera one way")
+    if "camera_matrix" not in doc.keys:
+        raise FormatError("missing camera_matrix", where=doc.source, hint=_HINT_KEYS)
+    if doc.number("fisheye_model") not in (None, 0.0):
+        raise CameraError("fisheye_model is set: the fisheye model is not supported",
+                          where=doc.where("fisheye_model"),
+                          hint="calibrate with OpenCV's pinhole model (k1 k2 p1 p2 k3)")
+    model = doc.string("distortion_model")
+    if model is not None and model not in _ROS_DIST_MODELS:
+        raise CameraError(f"distortion_model {model!r} is not supported",
+                          where=doc.where("distortion_model"),
+                          hint="use " + " or ".join(_ROS_DIST_MODELS))
+    K = doc.matrix("camera_matrix")
+    where = doc.where("camera_matrix")
+    if K.shape != (3, 3):
+        raise FormatError(f"camera_matrix is {K.shape[0]}x{K.shape[1]}, expected 3x3",
+                          where=where)
+    if K[0, 1] != 0.0:
+        raise CameraError(f"camera_matrix has skew {K[0, 1]:g} (row 1, column 2)", where=where,
+                          hint="reloc's pinhole model has no skew; calibrate without it")
+    if K[1, 0] != 0.0 or K[2, 0] != 0.0 or K[2, 1] != 0.0 or K[2, 2] != 1.0:
+        raise FormatError("camera_matrix is not an intrinsic matrix [[fx 0 cx] [0 fy cy] "
+                          "[0 0 1]]", where=where)
+    values = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+              "dist": (0.0,) * 5}
+    if "distortion_coefficients" in doc.keys:
+        d = doc.matrix("distortion_coefficients")
+        where = doc.where("distortion_coefficients")
+        if min(d.shape) != 1 or d.size not in _OPENCV_DIST_SIZES:
+            raise FormatError(f"distortion_coefficients is {d.shape[0]}x{d.shape[1]}; expected "
+                              "1xN or Nx1 with N in " + ", ".join(map(str, _OPENCV_DIST_SIZES)),
+                              where=where)
+        d = d.ravel()
+        if np.any(d[5:] != 0.0):
+            raise CameraError(f"distortion_coefficients has {np.count_nonzero(d[5:])} non-zero "
+                              f"coefficient(s) after the 5th (of {d.size})", where=where,
+                              hint="reloc models k1 k2 p1 p2 k3 only; calibrate without the "
+                              "rational, thin-prism or tilt terms")
+        values["dist"] = tuple(float(v) for v in np.pad(d[:5], (0, 5 - min(5, d.size))))
+    values["width"] = _integer(doc, "image_width", "image_width/height", 640)
+    values["height"] = _integer(doc, "image_height", "image_width/height", 480)
+    return values
 
 
 def parse_camera_yaml(text: str, source: str = "<camera yaml>") -> Camera:
-    """Parse an OpenCV / ORB-SLAM style camera file (``Camera.fx: 517.3`` ...).
+    """Parse a camera file with ``cv2.FileStorage``; three layouts are accepted.
 
-    Only flat ``key: value`` lines are read; other keys are ignored. fx, fy, cx
-    and cy are required; distortion defaults to 0, size to 640x480 and
-    DepthMapFactor to 5000.
+    * ORB-SLAM2: ``Camera.fx``, ``Camera.fy``, ``Camera.cx``, ``Camera.cy`` (required),
+      ``Camera.k1 k2 p1 p2 k3``, ``Camera.width``, ``Camera.height``, ``DepthMapFactor``.
+    * ORB-SLAM3: the same with ``Camera1.`` for the intrinsics and distortion,
+      ``Camera.type`` "PinHole" (or "Rectified": no distortion; other models are
+      refused), ``RGBD.DepthMapFactor``.
+    * OpenCV calibration (also ROS camera_info): ``camera_matrix`` (3x3
+      ``!!opencv-matrix``), ``distortion_coefficients`` (1xN or Nx1, N = 4, 5, 8,
+      12, 14; terms after k3 must be 0), ``image_width``, ``image_height``.
+
+    Other keys are ignored. Distortion defaults to 0, size to 640x480 and the depth
+    scale to 5000. The ``%YAML:1.0`` header is optional. Every problem raises
+    ``FormatError`` or ``CameraError`` naming the file (and line, where known).
     """
-    values: dict[str, float] = {}
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split("#", 1)[0].strip()
-        if not line or line.startswith("%") or line == "---":
-            continue
-        m = _YAML_LINE.match(line)
-        if not m:
-            continue
-        key, token = m.group(1), m.group(2).strip().strip("\"'")
-        if key not in _YAML_KEYS:
-            continue
-        try:
-            value = float(token)
-        except ValueError:
-            raise FormatError(f"{key} is not a number: {token!r}",
-                              where=f"{source}:{lineno}") from None
-        if not math.isfinite(value):
-            raise FormatError(f"{key} is not finite: {token!r}", where=f"{source}:{lineno}")
-        values[_YAML_KEYS[key]] = value
-    missing = [k for k in ("fx", "fy", "cx", "cy") if k not in values]
-    if missing:
-        raise FormatError(
-            "missing " + ", ".join(f"Camera.{k}" for k in missing), where=source,
-            hint="an OpenCV/ORB-SLAM camera file needs Camera.fx, fy, cx, cy",
-        )
-    width, height = values.get("width", 640.0), values.get("height", 480.0)
-    if width != int(width) or height != int(height):
-        raise FormatError("Camera.width/height must be integers", where=source)
+    doc = _CameraFile(text, source)
+    opencv = "camera_matrix" in doc.keys or "distortion_coefficients" in doc.keys
+    values = _opencv_values(doc) if opencv else _orbslam_values(doc)
     try:
         return Camera(
-            fx=values["fx"], fy=values["fy"], cx=values["cx"], cy=values["cy"],
-            dist=(values.get("k1", 0.0), values.get("k2", 0.0), values.get("p1", 0.0),
-                  values.get("p2", 0.0), values.get("k3", 0.0)),
-            width=int(width), height=int(height),
-            depth_scale=values.get("depth_scale", DEFAULT_DEPTH_SCALE),
+            fx=float(values["fx"]), fy=float(values["fy"]), cx=float(values["cx"]),
+            cy=float(values["cy"]), dist=values["dist"], width=values["width"],
+            height=values["height"], depth_scale=_depth_scale(doc),
             name=Path(source).stem if source != "<camera yaml>" else "yaml",
         )
     except CameraError as exc:
@@ -212,7 +460,7 @@ def parse_camera_yaml(text: str, source: str = "<camera yaml>") -> Camera:
 
 
 def load_camera_yaml(path: str | Path) -> Camera:
-    """Read a camera YAML file (see ``parse_camera_yaml``)."""
+    """Read a camera file (UTF-8 text; see ``parse_camera_yaml``)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")

@@ -534,6 +534,39 @@ def test_camera_yaml_bad(seq, out, tmp_path, text, message):
     assert_no_map(out)
 
 
+@pytest.mark.parametrize("text, where, message", [
+    ('%YAML:1.0\nFile.version: "1.0"\nCamera.type: "KannalaBrandt8"\nCamera1.fx: 517.3\n',
+     ":3: ", "Camera.type 'KannalaBrandt8' is not supported"),
+    ("Camera.fx: 517.3\nCamera.fy: 516.5\n  Camera.cx: 318.6\n", ":3: ",
+     "cannot parse: Incorrect indentation"),
+    ("camera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n"
+     "  data: [517.3, 0, 318.6, 0, 516.5, 255.3, 0, 0, 1]\n"
+     "distortion_coefficients: !!opencv-matrix\n  rows: 1\n  cols: 8\n  dt: d\n"
+     "  data: [0.2624, -0.9531, -0.0054, 0.0026, 1.1633, 0.1, 0, 0]\n", ":6: ",
+     "distortion_coefficients has 1 non-zero coefficient(s) after the 5th"),
+])
+def test_camera_file_bad_formats(seq, out, tmp_path, text, where, message):
+    yaml = tmp_path / "cam.yaml"
+    yaml.write_text(text)
+    assert_one_line_error(build(seq.root, out, "--camera", yaml), f"{yaml}{where}{message}")
+    assert_no_map(out)
+
+
+def test_camera_file_orb_slam3_builds_a_map(seq, out, tmp_path):
+    from reloc.mapdb import map_summary
+
+    yaml = tmp_path / "orbslam3.yaml"
+    yaml.write_text('%YAML:1.0\nFile.version: "1.0"\nCamera.type: "PinHole"\n'
+                    "Camera1.fx: 517.3\nCamera1.fy: 516.5\nCamera1.cx: 318.6\nCamera1.cy: 255.3\n"
+                    "Camera1.k1: 0.2624\nCamera1.k2: -0.9531\nCamera1.p1: -0.0054\n"
+                    "Camera1.p2: 0.0026\nCamera1.k3: 1.1633\nCamera.width: 640\n"
+                    "Camera.height: 480\nRGBD.DepthMapFactor: 5000.0\n")
+    result = build(seq.root, out, "--camera", yaml, "--index", "none")
+    assert result.exit_code == 0, stderr_of(result)
+    cam = map_summary(out)["camera"]
+    assert (cam["name"], cam["fx"], cam["cy"], cam["dist"][4]) == ("orbslam3", 517.3, 255.3, 1.1633)
+
+
 def test_camera_yaml_not_utf8_and_unknown_names(seq, out, tmp_path):
     yaml = tmp_path / "cam.yaml"
     yaml.write_bytes(b"Camera.fx: 5\xff17\n")
