@@ -26,6 +26,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -341,7 +342,7 @@ def _depth_scale(doc: _CameraFile) -> float:
     return DEFAULT_DEPTH_SCALE if value is None else value
 
 
-def _orbslam_values(doc: _CameraFile) -> dict:
+def _orbslam_values(doc: _CameraFile) -> dict[str, Any]:
     """ORB-SLAM2 (``Camera.fx``) or ORB-SLAM3 (``Camera1.fx``, ``Camera.type``) keys."""
     orb3 = "File.version" in doc.keys or any(k.startswith("Camera1.") for k in doc.keys)
     prefix = "Camera1." if orb3 else "Camera."
@@ -364,7 +365,7 @@ def _orbslam_values(doc: _CameraFile) -> dict:
     missing = [prefix + k for k in _INTRINSICS if prefix + k not in doc.keys]
     if missing:
         raise FormatError("missing " + ", ".join(missing), where=doc.source, hint=_HINT_KEYS)
-    values = {k: doc.number(prefix + k) for k in _INTRINSICS}
+    values: dict[str, Any] = {k: doc.number(prefix + k) for k in _INTRINSICS}
     dist_keys = [prefix + k for k in _DIST if prefix + k in doc.keys]
     if cam_type == "Rectified" and dist_keys:
         # ORB-SLAM3 ignores distortion of a "Rectified" camera; reloc does not guess
@@ -378,7 +379,7 @@ def _orbslam_values(doc: _CameraFile) -> dict:
     return values
 
 
-def _opencv_values(doc: _CameraFile) -> dict:
+def _opencv_values(doc: _CameraFile) -> dict[str, Any]:
     """An OpenCV calibration file: ``camera_matrix``, ``distortion_coefficients``,
     ``image_width``, ``image_height`` (also ROS camera_info YAML)."""
     for key in sorted(doc.keys):
@@ -408,8 +409,8 @@ def _opencv_values(doc: _CameraFile) -> dict:
     if K[1, 0] != 0.0 or K[2, 0] != 0.0 or K[2, 1] != 0.0 or K[2, 2] != 1.0:
         raise FormatError("camera_matrix is not an intrinsic matrix [[fx 0 cx] [0 fy cy] "
                           "[0 0 1]]", where=where)
-    values = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
-              "dist": (0.0,) * 5}
+    values: dict[str, Any] = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                              "dist": (0.0,) * 5}
     if "distortion_coefficients" in doc.keys:
         d = doc.matrix("distortion_coefficients")
         where = doc.where("distortion_coefficients")
