@@ -6,8 +6,8 @@ ratio test per map frame among its k neighbours and counts, per frame, the
 query descriptors that pass. The caller keeps the top-K frames by votes and
 reuses the neighbours as 2D-3D matches.
 
-Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``)
-------------------------------------------------------
+Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``; named in ``reloc.index_kinds``)
+--------------------------------------------------------------------------------------
 ``ivf`` (default)
     ``faiss.IndexBinaryIVF``: the descriptors are split into ``nlist`` lists
     around binary k-means centroids (k-majority: Hamming assignment, per-bit
@@ -34,7 +34,7 @@ Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``)
     the original feature rows as its ids and returns those. Memory: 40 bytes
     per indexed descriptor (32 code + 8 id) plus the centroids; faiss' growing
     lists need ~1.35x that while building.
-``exact``
+``flat`` (stored as ``exact`` by earlier versions, which still loads)
     Exhaustive exact k-NN (``faiss.knn_hamming``, the search of
     ``faiss.IndexBinaryFlat``), run on the map's descriptor array in place,
     without a copy; the baseline. Nothing is stored in the map for it
@@ -130,6 +130,7 @@ from typing import Any
 import numpy as np
 
 from reloc.errors import MapError
+from reloc.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind  # noqa: F401
 
 # Before faiss loads its bundled libgomp: idle OpenMP threads sleep instead of spinning
 # (see "Threads" above). An OMP_WAIT_POLICY already in the environment wins.
@@ -138,8 +139,6 @@ import faiss  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
-INDEX_KINDS: tuple[str, ...] = ("ivf", "exact")
-DEFAULT_INDEX: str = "ivf"
 DEFAULT_K = 8  # neighbours per query descriptor the relocalizer asks for
 DESCRIPTOR_BYTES = 32
 DESCRIPTOR_BITS = 8 * DESCRIPTOR_BYTES
@@ -214,6 +213,7 @@ def _flat(codes: np.ndarray) -> Any:
 
 
 def _check_kind(kind: str) -> str:
+    kind = canonical_index_kind(kind)
     if kind not in INDEX_KINDS:
         raise ValueError(f"unknown retrieval index kind {kind!r}; valid kinds: "
                          f"{', '.join(INDEX_KINDS)}")
@@ -385,21 +385,21 @@ class DescriptorIndex:
         return f"<{type(self).__name__} kind={self.kind} ntotal={self.ntotal} params={self.params}>"
 
 
-class ExactIndex(DescriptorIndex):
+class FlatIndex(DescriptorIndex):
     """Exhaustive exact k-NN over the descriptor array itself (no copy).
 
     Same search as ``faiss.IndexBinaryFlat`` (``faiss.knn_hamming``, heap variant),
     but it reads the map's array in place instead of holding a second copy.
     """
 
-    kind = "exact"
+    kind = "flat"
 
     def __init__(self, descriptors: np.ndarray):
         super().__init__(None, {"n_rows": len(descriptors)})
         self._desc = descriptors
 
     @classmethod
-    def build(cls, descriptors: np.ndarray) -> ExactIndex:
+    def build(cls, descriptors: np.ndarray) -> FlatIndex:
         return cls(descriptors)
 
     @property
@@ -538,12 +538,12 @@ def build_index(kind: str, descriptors: np.ndarray, *, rows: np.ndarray | None =
     ``response`` (N,) (``keypoints[:, 5]``); ``rows=`` indexes an explicit subset
     of rows instead. Search results are always original feature rows.
     """
-    _check_kind(kind)
+    kind = _check_kind(kind)
     desc = _as_descriptors(descriptors, "descriptors")
-    if kind == "exact":
+    if kind == "flat":
         if params or rows is not None:
-            raise ValueError("the exact index takes no parameters and indexes every row")
-        return ExactIndex.build(desc)
+            raise ValueError("the flat index takes no parameters and indexes every row")
+        return FlatIndex.build(desc)
     unknown = set(params) - set(_IVF_DEFAULTS)
     if unknown:
         raise ValueError(f"unknown ivf parameter(s) {', '.join(sorted(unknown))}; valid: "
@@ -590,19 +590,20 @@ def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any
                descriptors: np.ndarray | None = None) -> DescriptorIndex:
     """An index back from ``serialize()`` output and its ``params``.
 
-    ``exact`` is rebuilt from ``descriptors`` (the map's; the blob is ignored).
+    ``flat`` (or its old name ``exact``) is rebuilt from ``descriptors`` (the map's;
+    the blob is ignored).
     For ``ivf``, ``descriptors`` (optional) check that the index belongs to this
     map. A blob that does not deserialize, or does not fit, raises ``MapError``;
     an unknown kind ``ValueError``.
     """
-    _check_kind(kind)
+    kind = _check_kind(kind)
     params = dict(params or {})
     if descriptors is not None:
         descriptors = _as_descriptors(descriptors, "descriptors")
-    if kind == "exact":
+    if kind == "flat":
         if descriptors is None:
-            raise ValueError("an exact index is rebuilt from the map's descriptors; pass them")
-        return ExactIndex.build(descriptors)
+            raise ValueError("a flat index is rebuilt from the map's descriptors; pass them")
+        return FlatIndex.build(descriptors)
     try:
         arr = np.frombuffer(blob, np.uint8) if isinstance(blob, bytes | bytearray) else \
             np.ascontiguousarray(np.asarray([] if blob is None else blob, np.uint8).ravel())

@@ -385,9 +385,9 @@ def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,
     data = read_map(map_path, load_index=config.retrieval == "index")
     if config.retrieval == "index" and data.index_blob is not None:
         from reloc.errors import MapError
-        from reloc.index import INDEX_KINDS
+        from reloc.index_kinds import INDEX_KINDS, canonical_index_kind
 
-        if data.index_kind not in INDEX_KINDS:
+        if canonical_index_kind(data.index_kind) not in INDEX_KINDS:
             raise MapError(f"the map's retrieval index is of unknown kind {data.index_kind!r} "
                            f"(known: {', '.join(INDEX_KINDS)})", where=map_path,
                            hint="query with --retrieval exact, or rebuild the map")

@@ -21,7 +21,7 @@ def built(request, tmp_path_factory, fr1_dir, fr3_dir):
     seq = fr1_dir if request.param == "fr1" else fr3_dir
     out = tmp_path_factory.mktemp("b") / "map.h5"
     res = _build([seq, "-o", out, "--holdout-every", 7, "--holdout-offset", 3, "-q",
-                  "--index", "exact"])
+                  "--index", "flat"])
     return seq, out, res
 
 
@@ -76,7 +76,7 @@ def test_summary_and_info(built):
 
 
 def test_build_summary_printed(tmp_path, fr3_dir):
-    res = _build([fr3_dir, "-o", tmp_path / "m.h5", "--jobs", 1, "--index", "exact"])
+    res = _build([fr3_dir, "-o", tmp_path / "m.h5", "--jobs", 1, "--index", "flat"])
     data = read_map(tmp_path / "m.h5")
     assert f"{data.n_frames} mapped, 0 held out" in res.output
     assert "no depth" in res.output and "MiB" in res.output
@@ -96,7 +96,7 @@ def test_jobs_give_identical_maps(tmp_path, fr3_dir):
 
 def test_synthetic_world_points_of_one_corner_agree(tmp_path, synth_dir):
     out = tmp_path / "synth.h5"
-    _build([synth_dir, "-o", out, "-q", "--index", "exact"])
+    _build([synth_dir, "-o", out, "-q", "--index", "flat"])
     data = read_map(out)
     f, off = data.features, data.feature_offsets
     K = data.camera.K

@@ -1,4 +1,4 @@
-"""Tests of reloc.index: exact and ivf k-NN, serialization, errors and the per-frame vote.
+"""Tests of reloc.index: flat (exact) and ivf k-NN, serialization, errors and the per-frame vote.
 
 Self-contained: synthetic random descriptors only (no map, no data folder).
 """
@@ -68,16 +68,16 @@ def clustered():
 
 def test_kinds():
     assert DEFAULT_INDEX == INDEX_KINDS[0] == "ivf"
-    assert "exact" in INDEX_KINDS
+    assert INDEX_KINDS == ("ivf", "flat")  # "exact" is only the old name of "flat"
 
 
-def test_exact_equals_brute_force():
+def test_flat_equals_brute_force():
     rng = np.random.default_rng(0)
     desc = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
     queries = rng.integers(0, 256, (60, 32), dtype=np.uint8)
     queries[:10] = desc[rng.choice(3000, 10)]  # some exact hits (distance 0)
     k = 7
-    dist, rows = build_index("exact", desc).search(queries, k)
+    dist, rows = build_index("flat", desc).search(queries, k)
     assert dist.dtype == np.int32 and rows.dtype == np.int64 and dist.shape == (60, k)
     full = hamming(queries, desc)
     expected = np.sort(full, axis=1)[:, :k]
@@ -98,14 +98,14 @@ def test_fewer_than_k_and_empty():
         assert np.all(rows[:, :3] >= 0) and np.all(dist[:, 0] == 0)
         d0, r0 = idx.search(np.zeros((0, 32), np.uint8), 4)
         assert d0.shape == r0.shape == (0, 4)
-    empty = build_index("exact", np.zeros((0, 32), np.uint8))
+    empty = build_index("flat", np.zeros((0, 32), np.uint8))
     _, rows = empty.search(desc, 2)
     assert np.all(rows == -1)
 
 
 def test_ivf_recall_on_clustered_data(clustered):
     desc, _, queries = clustered
-    exact_d, _ = build_index("exact", desc).search(queries, 8)
+    exact_d, _ = build_index("flat", desc).search(queries, 8)
     idx = build_index(DEFAULT_INDEX, desc)
     dist, rows = idx.search(queries, 8)
     recall1 = np.mean(dist[:, 0] == exact_d[:, 0])
@@ -118,7 +118,7 @@ def test_ivf_recall_on_clustered_data(clustered):
 
 def test_two_level_quantizer_recall(clustered):
     desc, _, queries = clustered
-    exact_d, _ = build_index("exact", desc).search(queries, 4)
+    exact_d, _ = build_index("flat", desc).search(queries, 4)
     idx = build_index("ivf", desc, nlist=256, ntop=16)
     assert idx.params["ntop"] == 16 and idx.nprobe_top == 8
     dist, _ = idx.search(queries, 4)
@@ -139,14 +139,26 @@ def test_serialize_round_trip(clustered, params):
     assert back.nprobe == 1
 
 
-def test_exact_round_trip(clustered):
+def test_flat_round_trip(clustered):
     desc, _, queries = clustered
-    idx = build_index("exact", desc)
-    back = load_index("exact", idx.serialize(), idx.params, descriptors=desc)
+    idx = build_index("flat", desc)
+    assert idx.kind == "flat"
+    back = load_index("flat", idx.serialize(), idx.params, descriptors=desc)
     for a, b in zip(idx.search(queries, 3), back.search(queries, 3), strict=True):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError):
-        load_index("exact", idx.serialize(), idx.params)  # nothing to rebuild from
+        load_index("flat", idx.serialize(), idx.params)  # nothing to rebuild from
+
+
+def test_old_kind_name_exact_loads_as_flat(clustered):
+    desc, _, queries = clustered
+    idx = build_index("flat", desc)
+    # maps written before the rename store kind "exact"
+    old = load_index("exact", idx.serialize(), idx.params, descriptors=desc)
+    assert old.kind == "flat"
+    for a, b in zip(idx.search(queries, 3), old.search(queries, 3), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert build_index("exact", desc).kind == "flat"
 
 
 def test_per_frame_subset_returns_original_rows(clustered):
@@ -173,7 +185,7 @@ def test_per_frame_subset_returns_original_rows(clustered):
 
 def test_bad_kind_and_params():
     desc = np.zeros((10, 32), np.uint8)
-    with pytest.raises(ValueError, match="ivf, exact"):
+    with pytest.raises(ValueError, match="ivf, flat"):
         build_index("hnsw-nope", desc)
     with pytest.raises(ValueError, match="valid kinds"):
         load_index("bogus", np.zeros(4, np.uint8), {})
@@ -182,7 +194,7 @@ def test_bad_kind_and_params():
     with pytest.raises(ValueError):
         build_index("ivf", np.zeros((10, 16), np.uint8))
     with pytest.raises(ValueError):
-        build_index("exact", desc).search(np.zeros((2, 32), np.float32), 1)
+        build_index("flat", desc).search(np.zeros((2, 32), np.float32), 1)
 
 
 def test_damaged_blob_raises_map_error(clustered):
