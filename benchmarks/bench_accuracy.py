@@ -27,7 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import RESULTS_DIR, print_table, shared_data_dir, write_json
+from benchmarks.common import (
+    RESULTS_DIR,
+    configure_process,
+    print_table,
+    shared_data_dir,
+    write_json,
+)
 
 SEQUENCES = ("rgbd_dataset_freiburg1_xyz", "rgbd_dataset_freiburg3_teddy")
 MODES = ("exact", "index")
@@ -71,6 +77,7 @@ def bootstrap_ratio(a: np.ndarray, b: np.ndarray, n: int = 2000,
 
 
 def main(argv: list[str] | None = None) -> None:
+    configure_process()  # before anything imports faiss
     from reloc.build import build_map
     from reloc.mapdb import read_map
 

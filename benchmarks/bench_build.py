@@ -20,7 +20,14 @@ import os
 import tempfile
 from pathlib import Path
 
-from benchmarks.common import RESULTS_DIR, median, print_table, shared_data_dir, write_json
+from benchmarks.common import (
+    RESULTS_DIR,
+    configure_process,
+    median,
+    print_table,
+    shared_data_dir,
+    write_json,
+)
 
 
 def _cpu_s() -> float:
@@ -36,6 +43,7 @@ def _load() -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
+    configure_process()  # before anything imports faiss
     # imported here, not at module level: every worker process of the build imports
     # this module (multiprocessing's spawn re-imports __main__)
     import numpy as np

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from benchmarks.common import (
     RESULTS_DIR,
+    configure_process,
     median,
     percentile,
     print_table,
@@ -87,6 +88,7 @@ def run_queries(localizer, data, rows, warmup: int = 1,
 
 
 def main(argv: list[str] | None = None) -> None:
+    configure_process()  # before anything imports faiss
     from reloc.localize import LocalizeConfig, Localizer
     from reloc.mapdb import read_map
 

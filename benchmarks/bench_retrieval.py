@@ -58,7 +58,14 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import RESULTS_DIR, median, percentile, print_table, write_json
+from benchmarks.common import (
+    RESULTS_DIR,
+    configure_process,
+    median,
+    percentile,
+    print_table,
+    write_json,
+)
 
 POOL_BITS = 18
 RATIO, MAX_DISTANCE, TOP = 0.8, 64, 5
@@ -314,6 +321,7 @@ def _ints(text: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    configure_process()  # before anything imports faiss
     from reloc.mapdb import read_map
 
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_retrieval",

@@ -15,6 +15,17 @@ from typing import Any
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
+def configure_process() -> None:
+    """The first call of every benchmark's ``main``: the process settings the ``reloc``
+    CLI uses (``OMP_WAIT_POLICY=PASSIVE`` before faiss loads; see ``reloc.process``),
+    so that a benchmark measures what the CLI runs."""
+    from reloc.process import configure_process as configure
+
+    warning = configure()
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+
+
 def machine_info() -> dict[str, Any]:
     import cv2
     import numpy as np

@@ -27,6 +27,7 @@ import click
 
 from reloc._version import __version__
 from reloc.errors import RelocError
+from reloc.process import configure_process
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -47,6 +48,8 @@ class _State:
     """
 
     debug = False
+    # set by ``main`` before the command line is parsed, logged once logging is set up
+    process_warning: str | None = None
 
 
 state = _State()
@@ -255,6 +258,9 @@ def human_bytes(n: float) -> str:
 def cli(ctx: click.Context, verbose: int, quiet: int, debug: bool) -> None:
     """reloc: find where a camera is from one image, against an ORB map of a TUM RGB-D sequence."""
     configure_logging(verbose, quiet)
+    if state.process_warning:
+        logger.warning(state.process_warning)
+        state.process_warning = None
     ctx.ensure_object(dict)
     ctx.obj["quiet"] = quiet > 0
     ctx.obj["debug"] = debug or state.debug
@@ -266,6 +272,9 @@ def _on_sigterm(signum, frame):  # pragma: no cover - exercised in a subprocess
 
 def main() -> None:
     """The ``reloc`` entry point (also ``python -m reloc``)."""
+    # before anything imports faiss (nothing in reloc.cli does at import time): passive
+    # OpenMP waits, so that faiss may search on every core (see reloc.process)
+    state.process_warning = configure_process()
     # SIGTERM unwinds like Ctrl-C, so a build removes its partial map file
     with contextlib.suppress(ValueError, OSError, AttributeError):
         if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:

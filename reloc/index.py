@@ -105,12 +105,13 @@ it uses every core, and 2 threads roughly halve the time on an idle machine.
 ``set_num_threads`` applies to the *calling* thread only (OpenMP keeps this
 setting per thread). On a busy machine OpenMP's spinning waits are disastrous:
 with 2 threads on 2 loaded cores, a 10^7 search took 48-800 ms instead of
-12 ms. Two things are therefore done when this module is imported. First,
-``OMP_WAIT_POLICY=PASSIVE`` is set, unless it is already set and provided faiss
-is not loaded yet; this costs ~0.25 ms per query when idle and gave 12-14 ms
-on the busy machine. Second, the flat quantizers search all queries of a call
-in one batch rather than faiss' 32 per batch, which keeps the number of
-barriers small.
+12 ms. Two things are therefore done. First, ``OMP_WAIT_POLICY=PASSIVE`` in the
+environment before faiss is imported (``reloc.process.configure_process``, called
+by the CLI and the benchmarks; this module does not set it) makes idle threads
+sleep; this costs ~0.25 ms per query when idle and gave 12-14 ms on the busy
+machine, and ``use_default_threads`` uses all cores only then. Second, the flat
+quantizers search all queries of a call in one batch rather than faiss' 32 per
+batch, which keeps the number of barriers small.
 
 faiss 1.16.1 pitfalls avoided here: ``IndexBinaryIVF.use_heap = False`` returns
 no neighbours at all, and ``per_invlist_search = True`` corrupts the heap (the
@@ -127,15 +128,11 @@ import math
 import os
 from typing import Any
 
+import faiss
 import numpy as np
 
 from reloc.errors import MapError
 from reloc.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind  # noqa: F401
-
-# Before faiss loads its bundled libgomp: idle OpenMP threads sleep instead of spinning
-# (see "Threads" above). An OMP_WAIT_POLICY already in the environment wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-import faiss  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -759,8 +756,8 @@ def use_default_threads() -> int:
     """Apply reloc's faiss thread policy (process wide) and return the thread count.
 
     ``$RELOC_FAISS_THREADS`` if set (0 = all cores). Otherwise all cores when OpenMP
-    waits passively (``OMP_WAIT_POLICY=PASSIVE``, which this module sets unless the
-    environment already chose), else one thread: with spinning waits on a 2-core
+    waits passively (``OMP_WAIT_POLICY=PASSIVE`` in the environment, see
+    ``reloc.process.configure_process``), else one thread: with spinning waits on a 2-core
     machine under any other load, a 2-thread search of one query image was measured
     at 0.78 s against 0.01 s with one thread. With passive waits, 2 threads cut the
     retrieval of a 1000-frame map from 9.7 to 5.9 ms. Called when a map's index is
