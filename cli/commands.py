@@ -10,6 +10,7 @@ import click
 
 from reloc.camera import PRESETS
 from reloc.cli.main import FiniteFloatRange, cli, configure_logging, human_bytes, progress_bar
+from reloc.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind
 
 
 def verbosity_options(func):
@@ -31,19 +32,6 @@ def verbosity_options(func):
 def _quiet() -> bool:
     ctx = click.get_current_context()
     return bool(ctx.obj and ctx.obj.get("quiet"))
-
-
-def _check_index(kind: str | None) -> str | None:
-    """--index must be "none" or a kind reloc.index knows (checked before any work)."""
-    if kind is None or kind == "none":
-        return kind
-    try:
-        from reloc.index import INDEX_KINDS
-    except ImportError:
-        INDEX_KINDS = ()
-    if kind not in INDEX_KINDS:
-        raise click.BadParameter(f"{kind!r} is not one of: " + ", ".join(("none", *INDEX_KINDS)))
-    return kind
 
 
 CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YAML file "
@@ -105,14 +93,15 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
 @click.option("--fast-threshold", type=click.IntRange(min=1, max=255), default=20,
               show_default=True, help="ORB FAST threshold.")
 @click.option("--holdout-every", type=click.IntRange(min=1), default=None,
-              help="Hold out frames with index %% N == K (the queries of reloc evaluate).")
+              help="Hold out frames with index % N == K (the queries of reloc evaluate).")
 @click.option("--holdout-offset", type=click.IntRange(min=0), default=0, show_default=True,
               help="K in --holdout-every.")
 @click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0), default=0.02,
               show_default=True, help="Association tolerance in seconds (depth and ground truth).")
-@click.option("--index", "index_kind", default=None, callback=lambda c, p, v: _check_index(v),
-              help="Retrieval index stored in the map (see reloc query --retrieval): "
-              "none or a kind of reloc.index.")
+@click.option("--index", "index_kind", type=click.Choice(("none", *INDEX_KINDS)),
+              default=DEFAULT_INDEX, show_default=True,
+              help="Retrieval index stored in the map for reloc query --retrieval index: "
+              "ivf (approximate, fast) or flat (exhaustive search of all descriptors).")
 @click.option("--jobs", type=click.IntRange(min=1, max=256), default=None,
               help="Worker processes for feature extraction [default: number of cores].")
 @click.option("--overwrite", is_flag=True, help="Replace an existing map.")
@@ -131,11 +120,6 @@ def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, 
     if holdout_every and holdout_offset >= holdout_every:
         raise click.BadParameter(f"{holdout_offset} is not smaller than --holdout-every "
                                  f"({holdout_every})", param_hint="'--holdout-offset'")
-    if index_kind is None:
-        try:
-            from reloc.index import DEFAULT_INDEX as index_kind
-        except ImportError:
-            index_kind = "none"
     orb = OrbConfig(n_features=features, n_levels=levels, scale_factor=scale_factor,
                     fast_threshold=fast_threshold)
     with progress_bar(not _quiet(), desc="build-map") as wrap:
@@ -164,6 +148,7 @@ def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, 
 @cli.command("info")
 @click.argument("map_path", metavar="MAP.h5", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@verbosity_options
 def info_cmd(map_path, as_json):
     """Describe a map file."""
     from reloc.mapdb import map_summary
@@ -188,7 +173,10 @@ def info_cmd(map_path, as_json):
     click.echo(f"camera         {cam['name']}: fx {cam['fx']} fy {cam['fy']} cx {cam['cx']} "
                f"cy {cam['cy']} dist {cam['dist']} {cam['width']}x{cam['height']}, "
                f"depth scale {cam['depth_scale']}")
-    click.echo(f"index          {s['index_kind'] or 'none'}")
+    kind = s["index_kind"] or "none"
+    if canonical_index_kind(kind) != kind:
+        kind = f"{canonical_index_kind(kind)} (stored as {kind!r} by an earlier reloc)"
+    click.echo(f"index          {kind}")
     click.echo(f"file size      {human_bytes(s['size_bytes'])}")
 
 
@@ -202,6 +190,7 @@ def info_cmd(map_path, as_json):
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the scene textures and the camera path.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing synthetic sequence.")
+@verbosity_options
 def synth_cmd(out_dir, frames, seed, overwrite):
     """Write a synthetic RGB-D sequence in TUM layout (textured room, smooth camera path)."""
     from reloc.synth import synthesize_sequence

@@ -251,7 +251,7 @@ def human_bytes(n: float) -> str:
 @click.group(cls=RelocGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="reloc")
 @click.option("-v", "--verbose", count=True, help="More log output (repeat for debug).")
-@click.option("-q", "--quiet", count=True, help="Less output: no progress bars, warnings only.")
+@click.option("-q", "--quiet", count=True, help="Less output: no progress bars, errors only.")
 @click.option("--debug", is_flag=True, is_eager=True, callback=_set_debug,
               help="Show the traceback of an error (also accepted after the subcommand).")
 @click.pass_context

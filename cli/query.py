@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from reloc.cli.commands import config_from_options, matching_options
+from reloc.cli.commands import _quiet, config_from_options, matching_options, verbosity_options
 from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
 from reloc.errors import FormatError, ImageError, RelocError
 
@@ -128,6 +128,7 @@ def format_human(d: dict) -> str:
               help="Write query and best view side by side with the 20 best inlier matches.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Parallel queries (threads).")
+@verbosity_options
 def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutual, min_matches,
               min_inliers, min_match_ratio, ransac_px, depth_path, groundtruth, as_json, draw,
               jobs):
@@ -182,7 +183,7 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
         raise click.UsageError("no images to query")
     if single:
         sys.exit(EXIT_OK if last is not None and last.localized else EXIT_NO_MATCH)
-    if not as_json:
+    if not as_json and not _quiet():
         click.echo(f"{n_localized}/{n_done} localized", err=True)
 
 
