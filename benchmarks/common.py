@@ -15,6 +15,17 @@ from typing import Any
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
+def configure_process() -> None:
+    """The first call of every benchmark's ``main``: the process settings the ``reloc``
+    CLI uses (``OMP_WAIT_POLICY=PASSIVE`` before faiss loads; see ``reloc.process``),
+    so that a benchmark measures what the CLI runs."""
+    from reloc.process import configure_process as configure
+
+    warning = configure()
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+
+
 def machine_info() -> dict[str, Any]:
     import cv2
     import numpy as np
@@ -91,9 +102,3 @@ def write_json(path: Path, payload: dict[str, Any]) -> Path:
 def shared_data_dir() -> Path:
     return Path(os.environ.get("RELOC_SHARED_DATA",
                                Path(__file__).resolve().parents[1].parent / "shared" / "data"))
-
-
-def configure_process() -> None:
-    """Process-wide settings of a benchmark run, before faiss loads: OpenMP threads that
-    wait passively (see README "Performance")."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -6,8 +6,8 @@ ratio test per map frame among its k neighbours and counts, per frame, the
 query descriptors that pass. The caller keeps the top-K frames by votes and
 reuses the neighbours as 2D-3D matches.
 
-Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``)
-------------------------------------------------------
+Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``; named in ``reloc.index_kinds``)
+--------------------------------------------------------------------------------------
 ``ivf`` (default)
     ``faiss.IndexBinaryIVF``: the descriptors are split into ``nlist`` lists
     around binary k-means centroids (k-majority: Hamming assignment, per-bit
@@ -34,7 +34,7 @@ Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``)
     the original feature rows as its ids and returns those. Memory: 40 bytes
     per indexed descriptor (32 code + 8 id) plus the centroids; faiss' growing
     lists need ~1.35x that while building.
-``exact``
+``flat`` (stored as ``exact`` by earlier versions, which still loads)
     Exhaustive exact k-NN (``faiss.knn_hamming``, the search of
     ``faiss.IndexBinaryFlat``), run on the map's descriptor array in place,
     without a copy; the baseline. Nothing is stored in the map for it
@@ -105,12 +105,13 @@ it uses every core, and 2 threads roughly halve the time on an idle machine.
 ``set_num_threads`` applies to the *calling* thread only (OpenMP keeps this
 setting per thread). On a busy machine OpenMP's spinning waits are disastrous:
 with 2 threads on 2 loaded cores, a 10^7 search took 48-800 ms instead of
-12 ms. Two things are therefore done when this module is imported. First,
-``OMP_WAIT_POLICY=PASSIVE`` is set, unless it is already set and provided faiss
-is not loaded yet; this costs ~0.25 ms per query when idle and gave 12-14 ms
-on the busy machine. Second, the flat quantizers search all queries of a call
-in one batch rather than faiss' 32 per batch, which keeps the number of
-barriers small.
+12 ms. Two things are therefore done. First, ``OMP_WAIT_POLICY=PASSIVE`` in the
+environment before faiss is imported (``reloc.process.configure_process``, called
+by the CLI and the benchmarks; this module does not set it) makes idle threads
+sleep; this costs ~0.25 ms per query when idle and gave 12-14 ms on the busy
+machine, and ``use_default_threads`` uses all cores only then. Second, the flat
+quantizers search all queries of a call in one batch rather than faiss' 32 per
+batch, which keeps the number of barriers small.
 
 faiss 1.16.1 pitfalls avoided here: ``IndexBinaryIVF.use_heap = False`` returns
 no neighbours at all, and ``per_invlist_search = True`` corrupts the heap (the
@@ -127,19 +128,14 @@ import math
 import os
 from typing import Any
 
+import faiss
 import numpy as np
 
 from reloc.errors import MapError
-
-# Before faiss loads its bundled libgomp: idle OpenMP threads sleep instead of spinning
-# (see "Threads" above). An OMP_WAIT_POLICY already in the environment wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-import faiss  # noqa: E402
+from reloc.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind  # noqa: F401
 
 logger = logging.getLogger(__name__)
 
-INDEX_KINDS: tuple[str, ...] = ("ivf", "exact")
-DEFAULT_INDEX: str = "ivf"
 DEFAULT_K = 8  # neighbours per query descriptor the relocalizer asks for
 DESCRIPTOR_BYTES = 32
 DESCRIPTOR_BITS = 8 * DESCRIPTOR_BYTES
@@ -214,6 +210,7 @@ def _flat(codes: np.ndarray) -> Any:
 
 
 def _check_kind(kind: str) -> str:
+    kind = canonical_index_kind(kind)
     if kind not in INDEX_KINDS:
         raise ValueError(f"unknown retrieval index kind {kind!r}; valid kinds: "
                          f"{', '.join(INDEX_KINDS)}")
@@ -385,21 +382,21 @@ class DescriptorIndex:
         return f"<{type(self).__name__} kind={self.kind} ntotal={self.ntotal} params={self.params}>"
 
 
-class ExactIndex(DescriptorIndex):
+class FlatIndex(DescriptorIndex):
     """Exhaustive exact k-NN over the descriptor array itself (no copy).
 
     Same search as ``faiss.IndexBinaryFlat`` (``faiss.knn_hamming``, heap variant),
     but it reads the map's array in place instead of holding a second copy.
     """
 
-    kind = "exact"
+    kind = "flat"
 
     def __init__(self, descriptors: np.ndarray):
         super().__init__(None, {"n_rows": len(descriptors)})
         self._desc = descriptors
 
     @classmethod
-    def build(cls, descriptors: np.ndarray) -> ExactIndex:
+    def build(cls, descriptors: np.ndarray) -> FlatIndex:
         return cls(descriptors)
 
     @property
@@ -538,12 +535,12 @@ def build_index(kind: str, descriptors: np.ndarray, *, rows: np.ndarray | None =
     ``response`` (N,) (``keypoints[:, 5]``); ``rows=`` indexes an explicit subset
     of rows instead. Search results are always original feature rows.
     """
-    _check_kind(kind)
+    kind = _check_kind(kind)
     desc = _as_descriptors(descriptors, "descriptors")
-    if kind == "exact":
+    if kind == "flat":
         if params or rows is not None:
-            raise ValueError("the exact index takes no parameters and indexes every row")
-        return ExactIndex.build(desc)
+            raise ValueError("the flat index takes no parameters and indexes every row")
+        return FlatIndex.build(desc)
     unknown = set(params) - set(_IVF_DEFAULTS)
     if unknown:
         raise ValueError(f"unknown ivf parameter(s) {', '.join(sorted(unknown))}; valid: "
@@ -590,19 +587,20 @@ def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any
                descriptors: np.ndarray | None = None) -> DescriptorIndex:
     """An index back from ``serialize()`` output and its ``params``.
 
-    ``exact`` is rebuilt from ``descriptors`` (the map's; the blob is ignored).
+    ``flat`` (or its old name ``exact``) is rebuilt from ``descriptors`` (the map's;
+    the blob is ignored).
     For ``ivf``, ``descriptors`` (optional) check that the index belongs to this
     map. A blob that does not deserialize, or does not fit, raises ``MapError``;
     an unknown kind ``ValueError``.
     """
-    _check_kind(kind)
+    kind = _check_kind(kind)
     params = dict(params or {})
     if descriptors is not None:
         descriptors = _as_descriptors(descriptors, "descriptors")
-    if kind == "exact":
+    if kind == "flat":
         if descriptors is None:
-            raise ValueError("an exact index is rebuilt from the map's descriptors; pass them")
-        return ExactIndex.build(descriptors)
+            raise ValueError("a flat index is rebuilt from the map's descriptors; pass them")
+        return FlatIndex.build(descriptors)
     try:
         arr = np.frombuffer(blob, np.uint8) if isinstance(blob, bytes | bytearray) else \
             np.ascontiguousarray(np.asarray([] if blob is None else blob, np.uint8).ravel())
@@ -758,8 +756,8 @@ def use_default_threads() -> int:
     """Apply reloc's faiss thread policy (process wide) and return the thread count.
 
     ``$RELOC_FAISS_THREADS`` if set (0 = all cores). Otherwise all cores when OpenMP
-    waits passively (``OMP_WAIT_POLICY=PASSIVE``, which this module sets unless the
-    environment already chose), else one thread: with spinning waits on a 2-core
+    waits passively (``OMP_WAIT_POLICY=PASSIVE`` in the environment, see
+    ``reloc.process.configure_process``), else one thread: with spinning waits on a 2-core
     machine under any other load, a 2-thread search of one query image was measured
     at 0.78 s against 0.01 s with one thread. With passive waits, 2 threads cut the
     retrieval of a 1000-frame map from 9.7 to 5.9 ms. Called when a map's index is
