@@ -1,11 +1,20 @@
-"""Shared helpers of the benchmarks: timing, machine facts, tables, JSON results."""
+"""Shared helpers of the benchmarks: timing, machine facts, provenance, tables, JSON results.
+
+Every results JSON (``write_json``) records the machine, the time and the run's
+provenance: the git commit of the code (and whether the tree was dirty), the exact
+command, and the load average when the run started and when it wrote its results.
+The start snapshot is taken when this module is imported (a benchmark imports it
+first thing); ``run_started()`` takes it again, for a driver that starts later.
+"""
 
 from __future__ import annotations
 
 import json
 import os
 import platform
+import shlex
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -13,6 +22,60 @@ from pathlib import Path
 from typing import Any
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
+REPO_DIR = Path(__file__).resolve().parents[1]
+
+
+def _utc_now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def _load_average() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+_START = {"started_utc": _utc_now(), "load_average": _load_average()}
+
+
+def run_started() -> dict[str, Any]:
+    """Take the start snapshot (time, load average 1/5/15 min) now and return it."""
+    _START.update(started_utc=_utc_now(), load_average=_load_average())
+    return dict(_START)
+
+
+def git_state(repo: Path = REPO_DIR) -> dict[str, Any]:
+    """The commit checked out in ``repo``, whether tracked or new files differ from
+    it (``dirty``) and the first of those paths; ``commit`` is None outside git."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(repo), *args], check=True, text=True,
+                              capture_output=True, timeout=30).stdout
+
+    try:
+        commit = git("rev-parse", "HEAD").strip()
+        changed = [line[3:] for line in git("status", "--porcelain").splitlines()]
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None, "dirty_paths": []}
+    return {"commit": commit, "dirty": bool(changed), "dirty_paths": changed[:20]}
+
+
+def command_line() -> str:
+    """The command that started this process, as it can be run again (``-m`` kept)."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if spec is not None and spec.name:
+        argv = ["-m", spec.name.removesuffix(".__main__"), *sys.argv[1:]]
+    else:
+        argv = list(sys.argv)
+    return shlex.join([sys.executable, *argv])
+
+
+def provenance() -> dict[str, Any]:
+    """Commit, command, working directory and load average at start and now."""
+    return {"git": git_state(), "command": command_line(), "cwd": os.getcwd(),
+            "started_utc": _START["started_utc"],
+            "load_average_start": _START["load_average"],
+            "load_average_end": _load_average()}
 
 
 def machine_info() -> dict[str, Any]:
@@ -80,10 +143,11 @@ def print_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
 
 
 def write_json(path: Path, payload: dict[str, Any]) -> Path:
+    """Write ``payload`` with the machine, the time and the ``provenance()`` on top."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"machine": machine_info(), "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                    time.gmtime()), **payload}
+    payload = {"machine": machine_info(), "time_utc": _utc_now(),
+               "provenance": provenance(), **payload}
     path.write_text(json.dumps(payload, indent=2, default=str))
     return path
 
