@@ -3,8 +3,11 @@
 Every results JSON (``write_json``) records the machine, the time and the run's
 provenance: the git commit of the code (and whether the tree was dirty), the exact
 command, and the load average when the run started and when it wrote its results.
-The start snapshot is taken when this module is imported (a benchmark imports it
-first thing); ``run_started()`` takes it again, for a driver that starts later.
+The start snapshot (time, load average) is taken when this module is imported (a
+benchmark imports it first thing); a driver calls ``run_started()`` when it starts,
+which takes it again and also records the git state then, so that a commit made
+during a long run is not mistaken for the code that ran (without it, the git state
+is read when the results are written).
 """
 
 from __future__ import annotations
@@ -40,8 +43,8 @@ _START = {"started_utc": _utc_now(), "load_average": _load_average()}
 
 
 def run_started() -> dict[str, Any]:
-    """Take the start snapshot (time, load average 1/5/15 min) now and return it."""
-    _START.update(started_utc=_utc_now(), load_average=_load_average())
+    """Take the start snapshot (time, load average 1/5/15 min, git state) now; returns it."""
+    _START.update(started_utc=_utc_now(), load_average=_load_average(), git=git_state())
     return dict(_START)
 
 
@@ -72,7 +75,8 @@ def command_line() -> str:
 
 def provenance() -> dict[str, Any]:
     """Commit, command, working directory and load average at start and now."""
-    return {"git": git_state(), "command": command_line(), "cwd": os.getcwd(),
+    git = _START.get("git") or {**git_state(), "read_at": "end"}
+    return {"git": git, "command": command_line(), "cwd": os.getcwd(),
             "started_utc": _START["started_utc"],
             "load_average_start": _START["load_average"],
             "load_average_end": _load_average()}
