@@ -73,8 +73,8 @@ What is measured (each map size in fresh processes)
   stage medians, localized share, median translation / rotation error.
 * ``exact``: after those, ``--exact-queries`` of the same queries (evenly spread;
   default 5 up to 10^4 frames, 2 above) again with exact retrieval (every map frame
-  matched in turn), in the same process; the ratio of the medians of exact and
-  index on those queries.
+  matched in turn), in the same process (no warm-up of their own: they follow the
+  index queries); the ratio of the medians of exact and index on those queries.
 * ``file``: size of the map file.
 
 Results: tables on stdout, JSON at ``--out`` (with the run's provenance: commit, command,
