@@ -1,5 +1,7 @@
 """Rotation math, PnP, and the two-view estimators on synthetic data with known answers."""
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ from reloc.geometry import (
     homography_pose,
     pose_errors,
     quat_angle_deg,
+    quat_angles_deg,
     rotation_error_deg,
     solve_pnp,
 )
@@ -112,3 +115,155 @@ def test_essential_matrix_relative_pose():
     assert rel is not None
     assert rotation_error_deg(rel.R_q_m, R_q_m) < 0.1
     np.testing.assert_allclose(rel.translation_dir, t_q_m / np.linalg.norm(t_q_m), atol=1e-3)
+
+
+def _q(axis, deg) -> np.ndarray:
+    """xyzw quaternion of a rotation by ``deg`` about ``axis``."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    return Rotation.from_rotvec(np.radians(deg) * axis).as_quat()
+
+
+def _pose(xyz, q) -> np.ndarray:
+    return np.concatenate([np.asarray(xyz, float), np.asarray(q, float)])
+
+
+# --------------------------------------------------------------------- rotations
+
+
+def test_quat_angle_sign_invariant():
+    q = _q([1, 2, 3], 37.0)
+    a = quat_angles_deg(np.stack([q, q, -q]), np.stack([-q, q, q]))
+    np.testing.assert_allclose(a, 0.0, atol=1e-6)
+    # q vs -q of a different rotation: the same angle either way
+    p = _q([0, 0, 1], 20.0)
+    b = quat_angles_deg(np.stack([q, q, -q, -q]), np.stack([p, -p, p, -p]))
+    np.testing.assert_allclose(b, b[0], atol=1e-9)
+    assert b[0] == pytest.approx(quat_angle_deg(q, p), abs=1e-9)
+
+
+@pytest.mark.parametrize("deg", [0.0, 1e-4, 0.5, 45.0, 90.0, 179.0, 179.9, 179.999, 180.0])
+def test_quat_angle_known_angles(deg):
+    identity = np.array([0.0, 0.0, 0.0, 1.0])
+    q = _q([0.3, -1.0, 0.2], deg) if deg > 0 else identity
+    got = quat_angles_deg(q[None], identity[None])[0]
+    assert got == pytest.approx(deg, abs=1e-6)
+    # the order does not matter, nor the sign of either quaternion
+    assert quat_angles_deg(-identity[None], q[None])[0] == pytest.approx(deg, abs=1e-6)
+
+
+def test_quat_angle_near_180_between_two_rotations():
+    # 179.5 deg apart but each far from identity: R_b = R_a * Rz(179.5)
+    a = Rotation.from_rotvec([0.4, -0.2, 1.1])
+    b = a * Rotation.from_rotvec([0.0, 0.0, np.radians(179.5)])
+    got = quat_angles_deg(a.as_quat()[None], b.as_quat()[None])[0]
+    assert got == pytest.approx(179.5, abs=1e-6)
+    # rotations of 170 and -170 deg about one axis are 20 deg apart, not 340
+    c, d = _q([0, 1, 0], 170.0), _q([0, 1, 0], -170.0)
+    assert quat_angles_deg(c[None], d[None])[0] == pytest.approx(20.0, abs=1e-6)
+
+
+def test_quat_angle_matches_scipy_and_geometry():
+    rng = np.random.default_rng(3)
+    a = Rotation.random(200, random_state=rng)
+    b = Rotation.random(200, random_state=rng)
+    got = quat_angles_deg(a.as_quat(), b.as_quat())
+    want = np.degrees((a.inv() * b).magnitude())
+    np.testing.assert_allclose(got, want, atol=1e-7)
+    for i in range(5):
+        assert got[i] == pytest.approx(quat_angle_deg(a[i].as_quat(), b[i].as_quat()), abs=1e-9)
+
+
+def test_quat_angle_unnormalised_nan_and_shape():
+    q = _q([1, 0, 0], 30.0)
+    assert quat_angles_deg((3 * q)[None], q[None])[0] == pytest.approx(0.0, abs=1e-6)
+    out = quat_angles_deg(np.array([[np.nan] * 4, q]), np.array([q, q]))
+    assert math.isnan(out[0]) and out[1] == pytest.approx(0.0, abs=1e-6)
+    assert quat_angles_deg(np.zeros((0, 4)), np.zeros((0, 4))).shape == (0,)
+    with pytest.raises(ValueError):
+        quat_angles_deg(np.zeros((2, 4)), np.zeros((3, 4)))
+
+
+def test_pose_errors_vectorised():
+    q = _q([0, 0, 1], 10.0)
+    est = np.stack([_pose([3, 4, 0], q), _pose([0, 0, 0], -q), np.full(7, np.nan)])
+    gt = np.stack([_pose([0, 0, 0], q), _pose([0, 0, 1], _q([0, 0, 1], 12.0)),
+                   _pose([0, 0, 0], q)])
+    t, r = pose_errors(est, gt)
+    np.testing.assert_allclose(t[:2], [5.0, 1.0])
+    np.testing.assert_allclose(r[:2], [0.0, 2.0], atol=1e-6)
+    assert math.isnan(t[2]) and math.isnan(r[2])
+
+
+
+
+# ----------------------------------------------------------------- rotation helpers
+
+
+def test_matrix_quaternion_round_trip_against_scipy():
+    from reloc.geometry import axis_angle, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+
+    rng = np.random.default_rng(5)
+    rots = Rotation.random(500, random_state=rng)
+    # include the awkward ones: identity, 180 degrees about each axis, near 180
+    extra = Rotation.from_rotvec([[0, 0, 0], [np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi],
+                                  [0, 0, np.pi - 1e-7], [1e-9, 0, 0]])
+    for r in list(rots) + list(extra):
+        q_ref = r.as_quat()
+        q_ref = -q_ref if q_ref[3] < 0 else q_ref
+        R = r.as_matrix()
+        q = matrix_to_quat_xyzw(R)
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        # same rotation (q and -q are equal when w = 0)
+        assert min(np.abs(q - q_ref).max(), np.abs(q + q_ref).max()) < 1e-9
+        np.testing.assert_array_equal(quat_xyzw_to_matrix(r.as_quat()), R)  # scipy bit for bit
+        axis, angle = axis_angle(R)
+        assert angle == pytest.approx(np.degrees(r.magnitude()), abs=1e-6)
+        if angle > 1e-3:
+            np.testing.assert_allclose(Rotation.from_rotvec(np.radians(angle) * axis).as_matrix(),
+                                       R, atol=1e-9)
+
+
+def test_refine_pose_jacobian_and_convergence():
+    """Gauss-Newton from a pose 5 cm / 2 deg off reaches the true pose within the noise,
+    ignores gross outliers, and its covariance matches the scatter of repeated trials."""
+    from reloc.geometry import cam_from_world_to_tum, refine_pose
+
+    rng = np.random.default_rng(2)
+    R0 = Rotation.from_rotvec([0.05, -0.1, 0.02]).as_matrix()
+    t0 = np.array([0.1, -0.05, 0.2])
+    X = rng.uniform([-1, -1, 1], [1, 1, 3], (300, 3))
+    Xc = X @ R0.T + t0
+    clean = np.stack([K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2],
+                      K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]], axis=1)
+    errs, stds = [], []
+    for _ in range(30):
+        uv = clean + rng.normal(0, 0.5, clean.shape)
+        uv[:30] += rng.uniform(20, 60, (30, 2))  # 10 % gross outliers
+        R1 = Rotation.from_rotvec([0.02, 0.03, -0.01]).as_matrix() @ R0
+        t1 = t0 + np.array([0.03, 0.02, -0.04])
+        res = refine_pose(X, uv, K, R1, t1, chi2=9.0)
+        assert not res.inliers[:30].any() and res.inliers[30:].mean() > 0.95
+        te, re = pose_errors(cam_from_world_to_tum(res.R_cam_world, res.t_cam_world),
+                             cam_from_world_to_tum(R0, t0))
+        assert te < 0.003 and re < 0.1
+        errs.append(cam_from_world_to_tum(res.R_cam_world, res.t_cam_world)[:3])
+        stds.append(res.position_std_m)
+    scatter = np.sqrt(np.linalg.eigvalsh(np.cov(np.array(errs).T)).max())
+    assert 0.5 < np.median(stds) / scatter < 2.0
+
+
+def test_refine_pose_scales_residuals_by_sigma():
+    """A point with sigma 4 px and a 6 px residual is an inlier at chi2 9 (6/4 < 3), one
+    with sigma 1 px is not."""
+    from reloc.geometry import refine_pose
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform([-1, -1, 2], [1, 1, 4], (60, 3))
+    uv = np.stack([K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2], K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]],
+                  axis=1)
+    uv[0, 0] += 6.0
+    uv[1, 0] += 6.0
+    sigma = np.ones(60)
+    sigma[0] = 4.0
+    res = refine_pose(X, uv, K, np.eye(3), np.zeros(3), sigma_px=sigma, chi2=9.0)
+    assert res.inliers[0] and not res.inliers[1] and res.inliers[2:].all()

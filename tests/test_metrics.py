@@ -10,7 +10,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from reloc import metrics
-from reloc.geometry import quat_angle_deg
 
 
 def _q(axis, deg) -> np.ndarray:
@@ -21,73 +20,6 @@ def _q(axis, deg) -> np.ndarray:
 
 def _pose(xyz, q) -> np.ndarray:
     return np.concatenate([np.asarray(xyz, float), np.asarray(q, float)])
-
-
-# --------------------------------------------------------------------- rotations
-
-
-def test_quat_angle_sign_invariant():
-    q = _q([1, 2, 3], 37.0)
-    a = metrics.quat_angles_deg(np.stack([q, q, -q]), np.stack([-q, q, q]))
-    np.testing.assert_allclose(a, 0.0, atol=1e-6)
-    # q vs -q of a different rotation: the same angle either way
-    p = _q([0, 0, 1], 20.0)
-    b = metrics.quat_angles_deg(np.stack([q, q, -q, -q]), np.stack([p, -p, p, -p]))
-    np.testing.assert_allclose(b, b[0], atol=1e-9)
-    assert b[0] == pytest.approx(quat_angle_deg(q, p), abs=1e-9)
-
-
-@pytest.mark.parametrize("deg", [0.0, 1e-4, 0.5, 45.0, 90.0, 179.0, 179.9, 179.999, 180.0])
-def test_quat_angle_known_angles(deg):
-    identity = np.array([0.0, 0.0, 0.0, 1.0])
-    q = _q([0.3, -1.0, 0.2], deg) if deg > 0 else identity
-    got = metrics.quat_angles_deg(q[None], identity[None])[0]
-    assert got == pytest.approx(deg, abs=1e-6)
-    # the order does not matter, nor the sign of either quaternion
-    assert metrics.quat_angles_deg(-identity[None], q[None])[0] == pytest.approx(deg, abs=1e-6)
-
-
-def test_quat_angle_near_180_between_two_rotations():
-    # 179.5 deg apart but each far from identity: R_b = R_a * Rz(179.5)
-    a = Rotation.from_rotvec([0.4, -0.2, 1.1])
-    b = a * Rotation.from_rotvec([0.0, 0.0, np.radians(179.5)])
-    got = metrics.quat_angles_deg(a.as_quat()[None], b.as_quat()[None])[0]
-    assert got == pytest.approx(179.5, abs=1e-6)
-    # rotations of 170 and -170 deg about one axis are 20 deg apart, not 340
-    c, d = _q([0, 1, 0], 170.0), _q([0, 1, 0], -170.0)
-    assert metrics.quat_angles_deg(c[None], d[None])[0] == pytest.approx(20.0, abs=1e-6)
-
-
-def test_quat_angle_matches_scipy_and_geometry():
-    rng = np.random.default_rng(3)
-    a = Rotation.random(200, random_state=rng)
-    b = Rotation.random(200, random_state=rng)
-    got = metrics.quat_angles_deg(a.as_quat(), b.as_quat())
-    want = np.degrees((a.inv() * b).magnitude())
-    np.testing.assert_allclose(got, want, atol=1e-7)
-    for i in range(5):
-        assert got[i] == pytest.approx(quat_angle_deg(a[i].as_quat(), b[i].as_quat()), abs=1e-9)
-
-
-def test_quat_angle_unnormalised_nan_and_shape():
-    q = _q([1, 0, 0], 30.0)
-    assert metrics.quat_angles_deg((3 * q)[None], q[None])[0] == pytest.approx(0.0, abs=1e-6)
-    out = metrics.quat_angles_deg(np.array([[np.nan] * 4, q]), np.array([q, q]))
-    assert math.isnan(out[0]) and out[1] == pytest.approx(0.0, abs=1e-6)
-    assert metrics.quat_angles_deg(np.zeros((0, 4)), np.zeros((0, 4))).shape == (0,)
-    with pytest.raises(ValueError):
-        metrics.quat_angles_deg(np.zeros((2, 4)), np.zeros((3, 4)))
-
-
-def test_pose_errors():
-    q = _q([0, 0, 1], 10.0)
-    est = np.stack([_pose([3, 4, 0], q), _pose([0, 0, 0], -q), np.full(7, np.nan)])
-    gt = np.stack([_pose([0, 0, 0], q), _pose([0, 0, 1], _q([0, 0, 1], 12.0)),
-                   _pose([0, 0, 0], q)])
-    t, r = metrics.pose_errors(est, gt)
-    np.testing.assert_allclose(t[:2], [5.0, 1.0])
-    np.testing.assert_allclose(r[:2], [0.0, 2.0], atol=1e-6)
-    assert math.isnan(t[2]) and math.isnan(r[2])
 
 
 # -------------------------------------------------------------------- statistics
@@ -145,17 +77,10 @@ def test_false_accepts():
     assert fa.tolist() == [False, True, True, False, False, False]
 
 
-def test_retrieval_hits():
-    q = _q([0, 1, 0], 40.0)
-    query = np.stack([_pose([0, 0, 0], q)] * 5)
-    best = np.stack([
-        _pose([0.3, 0.0, 0.0], -q),                      # same orientation (sign flipped)
-        _pose([0.0, 0.6, 0.0], q),                       # too far
-        _pose([0.0, 0.0, 0.0], _q([0, 1, 0], 71.0)),     # 31 deg off
-        _pose([0.0, 0.0, 0.5], _q([0, 1, 0], 70.0)),     # on both bounds: a hit
-        np.full(7, np.nan),                              # no best view: a miss
-    ])
-    assert metrics.retrieval_hits(query, best).tolist() == [True, False, False, True, False]
+def test_overlap_hits():
+    hits = metrics.overlap_hits([0.3, 0.2999, 1.0, np.nan, 0.0])
+    assert hits.tolist() == [True, False, True, False, False]
+    assert metrics.overlap_hits([0.5], min_overlap=0.6).tolist() == [False]
 
 
 def test_distance_errors_signed():
