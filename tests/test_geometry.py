@@ -210,12 +210,12 @@ def test_matrix_quaternion_round_trip_against_scipy():
     for r in list(rots) + list(extra):
         q_ref = r.as_quat()
         q_ref = -q_ref if q_ref[3] < 0 else q_ref
-        R = r.as_matrix()
+        R = Rotation.from_quat(r.as_quat()).as_matrix()
         q = matrix_to_quat_xyzw(R)
         assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
         # same rotation (q and -q are equal when w = 0)
         assert min(np.abs(q - q_ref).max(), np.abs(q + q_ref).max()) < 1e-9
-        np.testing.assert_array_equal(quat_xyzw_to_matrix(r.as_quat()), R)  # scipy bit for bit
+        np.testing.assert_array_equal(quat_xyzw_to_matrix(r.as_quat()), R)  # scipy's, bitwise
         axis, angle = axis_angle(R)
         assert angle == pytest.approx(np.degrees(r.magnitude()), abs=1e-6)
         if angle > 1e-3:
