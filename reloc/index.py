@@ -4,7 +4,7 @@ Every query descriptor is looked up once in an index over *all* map
 descriptors (256-bit ORB, Hamming distance); ``frame_votes`` then applies the
 ratio test per map frame among its k neighbours and counts, per frame, the
 query descriptors that pass. The caller keeps the top-K frames by votes and
-reuses the neighbours as 2D-3D matches.
+matches them in full (``reloc.matching``).
 
 Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``; named in ``reloc.index_kinds``)
 --------------------------------------------------------------------------------------
@@ -46,57 +46,11 @@ distance per query; ``rows`` index the map's feature rows. Where fewer than k
 neighbours were found, ``rows`` is -1 and the distance is ``MISSING_DISTANCE``
 (257, more than any 256-bit Hamming distance).
 
-Measured (``python -m benchmarks.bench_retrieval``)
-----------------------------------------------------
-Machine: AMD EPYC (2 cores, AVX2, no AVX-512 popcount), faiss 1.16.1, numpy 2.4.
-One query = the ~1000 ORB descriptors of a held-out fr1_xyz image, k = 8.
-Times are medians of 30 searches (p95 in the JSON, mostly within +20 %). Recall@1 is the fraction of
-query descriptors whose nearest distance equals the exact one; the votes columns
-compare the ``frame_votes`` result (ratio 0.8, max distance 64) with the one from
-exact search. Results are in benchmarks/results/retrieval.json (idle machine) and
-retrieval_scale.json (10k and 100k frames, OMP_WAIT_POLICY=PASSIVE, load ~1-3).
-
-Real fr1_xyz map: 211 frames, 210,885 descriptors, 54 query images. Exact search
-takes 421 ms (1 thread) or 216 ms (2 threads); frame_votes takes 0.46 ms.
-
-======  ========  ========  ==========  ==========  ==============  ============
-nprobe  recall@1  recall@8  top-5 same  top-1 same  votes in top 5  ms 1 / 2 thr
-======  ========  ========  ==========  ==========  ==============  ============
-2       0.883     0.834     0.970       0.907       0.96 x exact    5.4 / 2.8
-3       0.923     0.881     0.974       0.926       0.98 x exact    6.8 / 3.9
-4       0.944     0.908     0.981       0.981       0.99 x exact    7.7 / 4.0
-======  ========  ========  ==========  ==========  ==============  ============
-
-Scale: synthetic maps in which each frame is a real fr1 frame with every bit
-flipped with p = 0.05 (see the benchmark). Exact search uses 2 threads.
-
-=======  ===  ==========  =====  ======  =================  =================  =====
-frames   N    nlist/ntop  build  index   recall@1 np 2/3/4  ms 2 thr np 2/3/4  exact
-=======  ===  ==========  =====  ======  =================  =================  =====
-1,000    1e6  4096/64     1.9 s  38 MB   0.92/0.95/0.97     3.8/4.6/5.3        1.0 s
-10,000   1e7  32768/256   38 s   383 MB  0.87/0.94/0.96     6.2/7.5/8.4        10 s
-100,000  1e8  131072/512  451 s  3.8 GB  0.87/0.93/0.96     11.6/14.0/16.5     103 s
-=======  ===  ==========  =====  ======  =================  =================  =====
-
-With 1 thread, nprobe 3 takes 8.8, 13.5 and 26.3 ms. At 1000 frames the
-default (nprobe 3) is 224x faster than exact search with 2 threads. At 100k
-frames recall was measured on 300 sampled query descriptors. The process grew
-by 5.1 GB while building (the index plus faiss' list slack and the training
-sample), on top of the 3.2 GB of descriptors.
-
-``per_frame=300`` at 10k frames (retrieval_per_frame300.json) is not the
-default. The index is 3.3x smaller (115 MB) and builds in 14 s instead of 38 s,
-but a search is only ~25 % faster (5.6 vs 7.5 ms, nprobe 3, 2 threads), since
-the coarse quantizer costs the same. Only a third of the exact nearest
-neighbours are left in the index, and the votes in the top 5 frames fall to
-0.8x those of exact search over the whole map. Use it only when memory is the
-limit.
-
-Also measured on the real map, on a busy machine, and rejected: faiss
-``IndexBinaryHNSW`` (M 16, efSearch 16) reached recall@1 0.96 at ~8 ms. It
-needs 128 bytes of links per vector (~13 GB at 10^8) and took 4.6 s to build
-for 2x10^5. ``IndexBinaryMultiHash`` (16 x 16 bits) reached recall@1 0.97 at
-114 ms.
+Choices and their measurements (``python -m benchmarks.bench_retrieval``; the figures
+are in benchmarks/results/retrieval*.json and README "Performance"): nprobe 3 is the
+default trade of recall against time; ``per_frame`` shrinks the index but loses a third
+of the exact neighbours; faiss' binary HNSW and multi-hash indexes were measured and
+rejected (more memory or slower for the same recall).
 
 Threads
 -------
@@ -672,8 +626,8 @@ def frame_votes(dist: np.ndarray, rows: np.ndarray, feature_frame: np.ndarray | 
     Returns ``votes`` (n_frames,) int64 -- passing query descriptors per frame --
     and ``matches`` (P, 3) int64 rows ``(frame, query_idx, map_row)`` sorted by
     frame, then query_idx. The matches of frame f are
-    ``matches[np.searchsorted(matches[:, 0], f):np.searchsorted(matches[:, 0], f, 'right')]``
-    (see ``frame_matches``); ``top_frames`` ranks the frames.
+    ``matches[np.searchsorted(matches[:, 0], f):np.searchsorted(matches[:, 0], f, 'right')]``;
+    ``top_frames`` ranks the frames.
     """
     dist = np.asarray(dist)
     rows = np.asarray(rows)
@@ -741,12 +695,6 @@ def top_frames(votes: np.ndarray, top_k: int, min_votes: int = 1) -> np.ndarray:
     votes = np.asarray(votes)
     order = np.lexsort((np.arange(len(votes)), -votes))[:max(0, int(top_k))]
     return order[votes[order] >= min_votes]
-
-
-def frame_matches(matches: np.ndarray, frame: int) -> np.ndarray:
-    """(n, 2) ``(query_idx, map_row)`` of one frame from ``frame_votes``' matches."""
-    lo, hi = np.searchsorted(matches[:, 0], [frame, frame + 1])
-    return matches[lo:hi, 1:]
 
 
 FAISS_THREADS_ENV = "RELOC_FAISS_THREADS"

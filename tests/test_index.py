@@ -16,7 +16,6 @@ from reloc.index import (
     MISSING_DISTANCE,
     binary_kmeans,
     build_index,
-    frame_matches,
     frame_votes,
     get_num_threads,
     load_index,
@@ -255,49 +254,75 @@ def test_frame_votes_hand_made_example():
     # a looser max_distance lets q3's frame-0 match through
     votes, matches = frame_votes(dist, rows, ff, n_frames=5, max_distance=70)
     np.testing.assert_array_equal(votes, [3, 1, 0, 1, 0])
-    np.testing.assert_array_equal(frame_matches(matches, 0), [[0, 0], [1, 0], [3, 2]])
+    np.testing.assert_array_equal(matches[matches[:, 0] == 0, 1:], [[0, 0], [1, 0], [3, 2]])
     # a looser ratio passes q1 in frame 1 (5 < 0.9 * 6) and q0 in frame 2 stays out (30 < 27?)
     votes, _ = frame_votes(dist, rows, ff, n_frames=5, ratio=0.9)
     np.testing.assert_array_equal(votes, [2, 2, 0, 1, 0])
     np.testing.assert_array_equal(top_frames(votes, 2), [0, 1])
     np.testing.assert_array_equal(top_frames(votes, 10), [0, 1, 3])  # zero votes dropped
-    assert len(frame_matches(matches, 4)) == 0
+    assert not (matches[:, 0] == 4).any()
 
 
-def test_frame_votes_matches_a_reference_loop():
+def _clustered_map(rng, n_frames=30, per_frame=60, n_queries=200):
+    """Map frames of noisy copies of query descriptors (so that real matches exist), the
+    rest random; returns query descriptors, map descriptors and frame of each map row."""
+    queries = rng.integers(0, 256, (n_queries, 32), dtype=np.uint8)
+    rows, frame = [], []
+    for f in range(n_frames):
+        src = queries[rng.choice(n_queries, per_frame // 2, replace=False)]
+        flips = np.packbits(rng.random((len(src), 256)) < rng.uniform(0.02, 0.3), axis=1)
+        noise = rng.integers(0, 256, (per_frame - len(src), 32), dtype=np.uint8)
+        rows.append(np.concatenate([src ^ flips, noise]))
+        frame += [f] * per_frame
+    return queries, np.ascontiguousarray(np.concatenate(rows)), np.array(frame)
+
+
+def _exact_per_frame_votes(queries, desc, frame, n_frames, ratio, max_distance):
+    """Reference: OpenCV's 2-NN per frame and Lowe's test (what exact retrieval does)."""
+    import cv2
+
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    out = {}
+    for f in range(n_frames):
+        sel = np.flatnonzero(frame == f)
+        for pair in bf.knnMatch(queries, desc[sel], k=2):
+            m, n = pair
+            if m.distance <= max_distance and m.distance < ratio * n.distance:
+                out[(f, m.queryIdx)] = int(sel[m.trainIdx])
+    return out
+
+
+def test_frame_votes_with_every_neighbour_equals_the_exact_per_frame_test():
+    """With the whole map in each k-NN list the per-frame rule is exactly Lowe's test in
+    every frame; with k = 8 it only ever drops matches (the k-th distance is a lower bound
+    of a frame's missing second best), never adds one."""
     rng = np.random.default_rng(11)
-    m, k, n_rows, n_frames = 300, 12, 500, 40
-    ff = np.sort(rng.integers(0, n_frames, n_rows))
-    rows = np.array([rng.choice(n_rows, k, replace=False) for _ in range(m)])
-    dist = np.sort(rng.integers(0, 100, (m, k)), axis=1)
-    rows[:20, -3:] = -1
-    dist[:20, -3:] = MISSING_DISTANCE
-    votes, matches = frame_votes(dist, rows, ff, n_frames, ratio=0.8, max_distance=64)
-    expect = []
-    for i in range(m):
-        ok = rows[i] >= 0
-        largest = dist[i][ok][-1]
-        seen: dict[int, list[int]] = {}
-        for j in np.flatnonzero(ok):
-            seen.setdefault(int(ff[rows[i, j]]), []).append(j)
-        for f, js in seen.items():
-            d1 = dist[i, js[0]]
-            d2 = dist[i, js[1]] if len(js) > 1 else largest
-            if d1 <= 64 and d1 < 0.8 * d2:
-                expect.append((f, i, rows[i, js[0]]))
-    expect.sort()
-    np.testing.assert_array_equal(matches, np.array(expect, np.int64).reshape(-1, 3))
-    np.testing.assert_array_equal(votes, np.bincount([e[0] for e in expect],
-                                                     minlength=n_frames))
+    n_frames = 30
+    queries, desc, frame = _clustered_map(rng, n_frames)
+    ref = _exact_per_frame_votes(queries, desc, frame, n_frames, 0.8, 64)
+    assert len(ref) > 500  # the map has real matches in many frames
+    flat = build_index("flat", desc)
+    dist, rows = flat.search(queries, len(desc))
+    votes, matches = frame_votes(dist, rows, frame, n_frames, ratio=0.8, max_distance=64)
+    got = {(int(f), int(q)): int(r) for f, q, r in matches}
+    assert set(got) == set(ref)
+    # the matched row is a nearest one of its frame (ties may pick another equal row)
+    d = lambda q, r: int(np.unpackbits(queries[q] ^ desc[r]).sum())  # noqa: E731
+    assert all(d(q, got[(f, q)]) == d(q, r) for (f, q), r in ref.items())
+    np.testing.assert_array_equal(votes, np.bincount([f for f, _ in ref], minlength=n_frames))
+    dist8, rows8 = flat.search(queries, 8)
+    v8, m8 = frame_votes(dist8, rows8, frame, n_frames, ratio=0.8, max_distance=64)
+    assert {(int(f), int(q)) for f, q, _ in m8} <= set(ref)
+    assert (v8 <= votes).all() and v8.sum() > 0
     # the same from feature_offsets (frames found by binary search), with every odd
     # frame empty: frame f becomes 2f
-    offsets = np.repeat(np.searchsorted(ff, np.arange(n_frames + 1)), 2)[1:]
-    v2, m2 = frame_votes(dist, rows, None, 2 * n_frames, ratio=0.8, max_distance=64,
+    offsets = np.repeat(np.searchsorted(frame, np.arange(n_frames + 1)), 2)[1:]
+    v2, m2 = frame_votes(dist8, rows8, None, 2 * n_frames, ratio=0.8, max_distance=64,
                          feature_offsets=offsets)
-    np.testing.assert_array_equal(v2[::2], votes)
+    np.testing.assert_array_equal(v2[::2], v8)
     assert not v2[1::2].any()
-    np.testing.assert_array_equal(m2[:, 0], 2 * matches[:, 0])
-    np.testing.assert_array_equal(m2[:, 1:], matches[:, 1:])
+    np.testing.assert_array_equal(m2[:, 0], 2 * m8[:, 0])
+    np.testing.assert_array_equal(m2[:, 1:], m8[:, 1:])
 
 
 def test_frame_votes_edge_cases():
