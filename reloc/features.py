@@ -177,18 +177,20 @@ def _fast_detector(threshold: int) -> cv2.FastFeatureDetector:
 
 def _spread(pts: np.ndarray, score: np.ndarray, n: int, width: int, height: int) -> np.ndarray:
     """Indices of ``n`` corners spread over the image: the strongest of every cell of a
-    grid of about ``n`` cells first, then the second strongest of every cell, ..."""
+    grid of about ``n`` cells first, then the second strongest of every cell, ...
+    (scores are FAST's, integers in [0, 255]; ties by position)."""
     if len(pts) <= n:
         return np.arange(len(pts))
     cell = max(4.0, float(np.sqrt(width * height / max(n, 1))))
     nx = int(np.ceil(width / cell))
     cid = (np.minimum((pts[:, 1] / cell).astype(np.int64), int(np.ceil(height / cell)) - 1)
            * nx + np.minimum((pts[:, 0] / cell).astype(np.int64), nx - 1))
-    order = np.lexsort((-score, cid))
+    weak = 255 - np.clip(score, 0, 255).astype(np.int64)
+    order = np.argsort(cid * 256 + weak, kind="stable")
     counts = np.bincount(cid[order])
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.arange(len(order)) - np.repeat(starts[counts > 0], counts[counts > 0])
-    pick = order[np.lexsort((-score[order], rank))[:n]]
+    starts = np.cumsum(counts) - counts
+    rank = np.arange(len(order)) - starts[cid[order]]
+    pick = order[np.argsort(rank * 256 + weak[order], kind="stable")[:n]]
     return np.sort(pick)
 
 
@@ -206,12 +208,13 @@ def _circle(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _ic_angles(level: np.ndarray, pts: np.ndarray, radius: int) -> np.ndarray:
-    """Orientation (degrees, [0, 360)) of corners by the intensity centroid of a disc."""
+    """Orientation (degrees, [0, 360)) of corners by the intensity centroid of a disc
+    (OpenCV's ICAngle); the corners must lie ``radius`` pixels inside the image."""
     u, v, flat = _circle(radius)
-    pad = np.pad(level, radius, mode="reflect")
-    windows = np.lib.stride_tricks.sliding_window_view(pad, (2 * radius + 1,) * 2)
-    xi = np.rint(pts[:, 0]).astype(np.int64)
-    yi = np.rint(pts[:, 1]).astype(np.int64)
+    # (corners lie at least ``radius`` pixels inside the level: no padding needed)
+    windows = np.lib.stride_tricks.sliding_window_view(level, (2 * radius + 1,) * 2)
+    xi = np.rint(pts[:, 0]).astype(np.int64) - radius
+    yi = np.rint(pts[:, 1]).astype(np.int64) - radius
     patches = windows[yi, xi].reshape(len(pts), -1)[:, flat].astype(np.float32)
     uv = np.stack([u, v], axis=1).astype(np.float32)
     m = patches @ uv
@@ -237,18 +240,18 @@ def _grid_keypoints(gray: np.ndarray, config: OrbConfig) -> list[cv2.KeyPoint]:
         # FAST where the descriptor patch fits (3 more pixels for FAST's own circle)
         x0, y0 = border - 3, border - 3
         inner = level[y0:h - y0, x0:w - x0]
-        pts, score = _fast(inner, config.fast_threshold)
-        # cells without a corner at the strong threshold get one more try at the weak one
-        ny, nx = -(-inner.shape[0] // c), -(-inner.shape[1] // c)
-        found = np.zeros((ny, nx), bool)
-        found[(pts[:, 1] // c).astype(np.int64), (pts[:, 0] // c).astype(np.int64)] = True
-        if not found.all() and config.min_fast_threshold < config.fast_threshold:
-            mask = np.repeat(np.repeat((~found).astype(np.uint8) * 255, c, 0), c, 1)
-            weak_pts, weak_score = _fast(inner, config.min_fast_threshold,
-                                         np.ascontiguousarray(mask[:inner.shape[0],
-                                                                   :inner.shape[1]]))
-            pts = np.concatenate([pts, weak_pts])
-            score = np.concatenate([score, weak_score])
+        # one FAST pass at the weak threshold; a 30-pixel cell that has a corner at the
+        # strong threshold keeps only those (FAST's score is the largest threshold at
+        # which a corner is still detected)
+        pts, score = _fast(inner, config.min_fast_threshold)
+        if len(pts) and config.min_fast_threshold < config.fast_threshold:
+            cid = ((pts[:, 1] // c).astype(np.int64) * (inner.shape[1] // c + 1)
+                   + (pts[:, 0] // c).astype(np.int64))
+            strong = score >= config.fast_threshold
+            has_strong = np.zeros(int(cid.max()) + 1, bool)
+            has_strong[cid[strong]] = True
+            keep = strong | ~has_strong[cid]
+            pts, score = pts[keep], score[keep]
         pts = pts + np.float32(x0)
         keep = ((pts[:, 0] >= border) & (pts[:, 0] < w - border)
                 & (pts[:, 1] >= border) & (pts[:, 1] < h - border))

@@ -304,7 +304,7 @@ class RefinedPose:
 def refine_pose(
     points_world: np.ndarray, points_px: np.ndarray, K: np.ndarray, R_cam_world: np.ndarray,
     t_cam_world: np.ndarray, *, sigma_px: np.ndarray | float = 1.0, chi2: float = 5.991,
-    weights: np.ndarray | float = 1.0, rounds: int = 4, iterations: int = 4,
+    weights: np.ndarray | float = 1.0, rounds: int = 3, iterations: int = 3,
 ) -> RefinedPose:
     """Robust Gauss-Newton refinement of a cam_from_world pose (ORB-SLAM's pose
     optimisation): residuals scaled by ``sigma_px`` per point (the keypoint's

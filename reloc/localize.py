@@ -60,7 +60,7 @@ logger = logging.getLogger(__name__)
 
 STATUS_LOCALIZED = "localized"
 STATUS_NO_MATCH = "no_match"
-MAX_TWO_VIEW_POINTS = 500  # correspondences used for the homography and essential matrix
+MAX_TWO_VIEW_POINTS = 200  # correspondences used for the homography and essential matrix
 
 
 @dataclass(frozen=True)
