@@ -21,7 +21,7 @@ Per protocol and mode: queries, localized, within 1 cm/1 deg ... 10 cm/10 deg (f
 all queries), median / p90 / max errors, accepted queries worse than 25 cm or 10 deg and
 worse than 5 cm / 5 deg, latency median / p95, recall@1 by view overlap, and the ceiling:
 the queries that have a mapped view seeing >= 30 % of their depth points (ground truth).
-Every query is localized with the library's ``reloc.evaluate.evaluate``, so the figures are
+Every query is localized with the library's ``reloc.evaluation.evaluate``, so the figures are
 ``reloc evaluate``'s. Results: a table on stdout, JSON at ``--out``.
 """
 
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     from benchmarks.common import configure_process
 
     configure_process()
-    from reloc.evaluate import evaluate, summarize_records
+    from reloc.evaluation import evaluate, summarize_records
     from reloc.features import OrbConfig
     from reloc.localize import LocalizeConfig, load_localizer
 

@@ -79,13 +79,15 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
               help="Print summary.json to stdout instead of the table.")
 @click.option("--no-plots", is_flag=True, help="Skip the pictures (faster).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing report folder.")
+@click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
+              help="Parallel queries (threads); the results are the same.")
 @verbosity_options
 def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, camera, max_dt,
-                 as_json, no_plots, overwrite, **kwargs):
+                 as_json, no_plots, overwrite, jobs, **kwargs):
     """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
     frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
     from reloc.camera import resolve_camera
-    from reloc.evaluate import evaluate
+    from reloc.evaluation import evaluate
     from reloc.report import check_report_dir, summary_json, write_report
 
     config = config_from_options(**_config_kwargs(kwargs))
@@ -95,7 +97,7 @@ def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, ca
     with progress_bar(not _quiet(), desc="evaluate") as wrap:
         result = evaluate(sequence_dir, map_path, config=config, every=every, limit=limit,
                           negatives_dir=negatives_dir, progress=wrap, max_dt_s=max_dt,
-                          camera=cam)
+                          camera=cam, jobs=jobs)
     write_report(result, output, overwrite=overwrite, plots=not no_plots)
     if as_json:
         click.echo(summary_json(result), nl=False)

@@ -1,6 +1,22 @@
-"""reloc: relocalization and place recognition against an ORB map of a TUM RGB-D sequence."""
+"""reloc: relocalization and place recognition against an ORB map of a TUM RGB-D sequence.
 
+The entry points (imported on first use, so ``import reloc`` stays light)::
+
+    import reloc
+    reloc.build_map("rgbd_dataset_freiburg1_xyz", "fr1.h5", holdout_every=5)
+    localizer = reloc.load_localizer("fr1.h5")
+    result = reloc.localize_image("query.png", localizer)
+    print(result.status, result.t_world_cam)  # tx ty tz qx qy qz qw (camera to world)
+
+``reloc.evaluate(sequence_dir, map)`` measures a map on frames with ground truth;
+``LocalizeConfig`` and ``OrbConfig`` hold the settings of queries and of map building.
+"""
+
+from __future__ import annotations
+
+import importlib
 import logging
+from typing import TYPE_CHECKING, Any
 
 from reloc._version import __version__
 from reloc.errors import (
@@ -13,10 +29,56 @@ from reloc.errors import (
     SequenceError,
 )
 
+if TYPE_CHECKING:
+    from reloc.build import BuildReport, build_map
+    from reloc.camera import Camera
+    from reloc.evaluation import EvaluationResult, evaluate
+    from reloc.features import OrbConfig
+    from reloc.localize import (
+        Localization,
+        LocalizeConfig,
+        Localizer,
+        load_localizer,
+        localize_image,
+    )
+
 logging.getLogger(__name__).addHandler(logging.NullHandler())
+
+_LAZY = {
+    "build_map": "reloc.build", "BuildReport": "reloc.build",
+    "load_localizer": "reloc.localize", "localize_image": "reloc.localize",
+    "Localizer": "reloc.localize", "LocalizeConfig": "reloc.localize",
+    "Localization": "reloc.localize",
+    "evaluate": "reloc.evaluation", "EvaluationResult": "reloc.evaluation",
+    "OrbConfig": "reloc.features", "Camera": "reloc.camera",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'reloc' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "__version__",
+    "build_map",
+    "BuildReport",
+    "load_localizer",
+    "localize_image",
+    "Localizer",
+    "LocalizeConfig",
+    "Localization",
+    "evaluate",
+    "EvaluationResult",
+    "OrbConfig",
+    "Camera",
     "RelocError",
     "FormatError",
     "SequenceError",

@@ -2,7 +2,7 @@
 
 ``run_demo`` synthesizes a sequence (``reloc.synth``) into ``out_dir/synthetic_room``,
 builds ``out_dir/map.h5`` with every ``holdout_every``-th frame held out
-(``reloc.build``), evaluates those frames (``reloc.evaluate``) and writes the report
+(``reloc.build``), evaluates those frames (``reloc.evaluation``) and writes the report
 to ``out_dir/report`` (``reloc.report``).
 
 ``out_dir`` belongs to the demo: it is marked by a ``.reloc-demo`` file, and a folder
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from reloc.errors import EvaluationError
-from reloc.evaluate import EvaluationResult, evaluate
+from reloc.evaluation import EvaluationResult, evaluate
 from reloc.localize import LocalizeConfig
 
 __all__ = ["DEMO_MARKER", "DemoResult", "run_demo"]

@@ -486,6 +486,11 @@ def inlier_depths_m(data: MapData, inlier_pairs: np.ndarray, t_world_cam: np.nda
 
 def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,
                    camera: Camera | None = None) -> Localizer:
+    """A ``Localizer`` for the map file ``map_path`` (read once, memory-mapped).
+
+    config: pipeline settings (default ``LocalizeConfig()``); camera: the query camera
+    when it differs from the map's. Raises ``reloc.MapError`` for a map that cannot be
+    used."""
     from reloc.mapdb import read_map
 
     config = config or LocalizeConfig()
@@ -500,3 +505,34 @@ def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,
                            hint="query with --retrieval exact, or rebuild the map")
     return Localizer(data, config, camera)
 
+
+def localize_image(image: str | Path | np.ndarray, localizer: Localizer | str | Path, *,
+                   config: LocalizeConfig | None = None, depth: str | Path | None = None,
+                   gt_t_world_cam: np.ndarray | None = None) -> Localization:
+    """Localize one image against a map: the whole ``reloc query`` pipeline.
+
+    image: a file path (read as gray, checked against the camera's size) or a uint8
+    array (gray or BGR); localizer: a ``Localizer`` or a map path (loaded with
+    ``config``; load it once with ``load_localizer`` for many images); depth: the
+    query's depth PNG, for the distance to the scene; gt_t_world_cam: the true pose
+    (7,), for the errors in ``Localization.gt``. Returns the ``Localization``
+    (``status`` "localized" or "no_match", ``t_world_cam`` tx ty tz qx qy qz qw).
+    """
+    from reloc.features import to_gray
+    from reloc.images import read_depth, read_gray
+    from reloc.query import timestamp_from_name
+
+    if not isinstance(localizer, Localizer):
+        localizer = load_localizer(localizer, config)
+    elif config is not None and config != localizer.config:
+        raise ValueError("config differs from the given Localizer's config")
+    size = (localizer.camera.width, localizer.camera.height)
+    name, stamp = "", None
+    if isinstance(image, (str, Path)):
+        name, stamp = str(image), timestamp_from_name(image)
+        gray = read_gray(image, expected_size=size)
+    else:
+        gray = to_gray(np.asarray(image))
+    depth_raw = read_depth(depth, expected_size=size) if depth is not None else None
+    return localizer.localize(QueryInput(gray, name=name, timestamp_s=stamp, depth_raw=depth_raw,
+                                         gt_t_world_cam=gt_t_world_cam))

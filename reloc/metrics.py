@@ -29,7 +29,7 @@ Definitions (the README copies them)
 * **View overlap** of a mapped view for a query: the fraction of the query's valid
   depth points (back-projected with the query's ground-truth pose) that lie in front
   of the mapped view's camera and inside its image (its ground-truth pose, the map's
-  camera). ``reloc.evaluate.view_overlaps`` computes it.
+  camera). ``reloc.evaluation.view_overlaps`` computes it.
 * **Recall@1** (``overlap_hits``): a query is a hit when its best map view (the view
   the pose was verified against) has a view overlap of at least 0.3 with it. Queries
   without a best view or without depth are misses. Recall@1 = hits / queries. The

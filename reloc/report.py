@@ -40,7 +40,7 @@ import numpy as np
 
 from reloc._version import __version__
 from reloc.errors import EvaluationError
-from reloc.evaluate import EvaluationResult, QueryRecord
+from reloc.evaluation import EvaluationResult, QueryRecord
 from reloc.fsutil import swap_into_place
 from reloc.metrics import STAGES, WITHIN_THRESHOLDS, as_float
 from reloc.tum import write_trajectory

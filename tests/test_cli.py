@@ -150,7 +150,7 @@ def _python(code: str, **env: str) -> subprocess.CompletedProcess:
 
 
 def test_importing_the_library_leaves_the_environment_alone():
-    out = _python("import os, reloc.index, reloc.localize, reloc.build, reloc.evaluate\n"
+    out = _python("import os, reloc.index, reloc.localize, reloc.build, reloc.evaluation\n"
                   "print(os.environ.get('OMP_WAIT_POLICY'))")
     assert out.stdout.split() == ["None"]
 

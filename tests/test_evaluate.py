@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from helpers import gt_pose_at, nearest_depth_file, tum_rows
 
 from reloc.errors import EvaluationError
-from reloc.evaluate import evaluate, select_queries
+from reloc.evaluation import evaluate, select_queries
 from reloc.localize import LocalizeConfig
 from reloc.report import MARKER, PLOTS, write_report
 from reloc.tum import interpolate_poses, load_sequence, read_trajectory

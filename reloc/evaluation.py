@@ -37,7 +37,7 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -442,6 +442,28 @@ def summarize_records(queries: list[QueryRecord],
     )
 
 
+def _in_order(fn: Callable[[Any], QueryRecord], items: list, jobs: int
+              ) -> Iterator[QueryRecord]:
+    """fn over items, in order; with jobs > 1 in a thread pool (a bounded window of
+    queued items, so that a consumer that stops early, e.g. Ctrl-C, waits for little)."""
+    if jobs <= 1:
+        yield from map(fn, items)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
+        window: list = []
+        for item in items:
+            window.append(pool.submit(fn, item))
+            if len(window) >= 2 * jobs:
+                yield window.pop(0).result()
+        for fut in window:
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def map_info(data: MapData) -> dict[str, Any]:
     """A short JSON-ready description of the map (for summary.json)."""
     counts = np.diff(data.feature_offsets)
@@ -474,6 +496,7 @@ def evaluate(
     progress: Callable[[Iterable], Iterable] | None = None,
     max_dt_s: float | None = None,
     camera: Camera | None = None,
+    jobs: int = 1,
 ) -> EvaluationResult:
     """Localize the query frames of ``sequence_dir`` (and the negatives) and measure.
 
@@ -483,12 +506,15 @@ def evaluate(
     (applied to the negatives as well). max_dt_s: association tolerance of depth and
     ground truth (default: the map's, or ``DEFAULT_MAX_DT_S`` before the map is read).
     progress: optional wrapper of the iterable of images (e.g. tqdm). camera: the query
-    camera when it differs from the map's (only with a map path). Raises
-    EvaluationError (or another RelocError) for bad input.
+    camera when it differs from the map's (only with a map path). jobs: queries run at
+    once in threads (OpenCV and faiss release the GIL; the results are the same and in
+    the same order). Raises EvaluationError (or another RelocError) for bad input.
     """
     t_start = time.perf_counter()
     if every < 1:
         raise ValueError("every must be >= 1")
+    if jobs < 1:
+        raise ValueError("jobs must be >= 1")
     if limit is not None and limit < 1:
         raise ValueError("limit must be >= 1 (or None)")
     root = Path(sequence_dir)
@@ -524,15 +550,17 @@ def evaluate(
 
     tasks: list[tuple[str, Any]] = [("query", f) for f in frames]
     tasks += [("negative", p) for p in (neg_paths or [])]
-    wrap = progress or (lambda it: it)
-    queries: list[QueryRecord] = []
-    negatives: list[QueryRecord] = []
-    for kind, item in wrap(tasks):
+
+    def run(task: tuple[str, Any]) -> QueryRecord:
+        kind, item = task
         if kind == "query":
-            queries.append(_run_query(localizer, seq.root, item))
-        else:
-            assert neg_root is not None
-            negatives.append(_run_negative(localizer, item, neg_root))
+            return _run_query(localizer, seq.root, item)
+        assert neg_root is not None
+        return _run_negative(localizer, item, neg_root)
+
+    records = list((progress or (lambda it: it))(_in_order(run, tasks, jobs)))
+    queries = records[:len(frames)]
+    negatives = records[len(frames):]
 
     summary = summarize_records(queries, None if neg_paths is None else negatives)
     summary.update({
