@@ -1,0 +1,76 @@
+"""The grid ORB detector against OpenCV's, on real TUM frames and a blurred copy."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from reloc.features import OrbConfig, _ic_angles, extract, level_shares
+from reloc.images import read_gray
+
+
+@pytest.fixture(scope="module")
+def images(fr1_dir, fr3_dir):
+    paths = sorted((fr1_dir / "rgb").glob("*.png"))[::60] + sorted((fr3_dir / "rgb").glob(
+        "*.png"))[::30]
+    return [read_gray(p) for p in paths]
+
+
+def _cells_covered(kp: np.ndarray, nx=16, ny=12) -> int:
+    cx = np.minimum((kp[:, 0] / 640 * nx).astype(int), nx - 1)
+    cy = np.minimum((kp[:, 1] / 480 * ny).astype(int), ny - 1)
+    return len(np.unique(cy * nx + cx))
+
+
+def test_grid_keeps_n_features_spread_over_the_image(images):
+    grid, ocv = OrbConfig(detector="grid"), OrbConfig(detector="opencv")
+    for img in images:
+        kg, dg = extract(img, grid)
+        ko, _ = extract(img, ocv)
+        assert len(kg) == grid.n_features == len(dg)
+        assert _cells_covered(kg) >= _cells_covered(ko)
+        counts = np.bincount(kg[:, 4].astype(int), minlength=grid.n_levels)
+        assert (counts <= level_shares(grid)).all()
+        # inside the image, away from the border where the descriptor patch would not fit
+        assert kg[:, 0].min() >= 31 and kg[:, 0].max() < 640 - 31
+        assert kg[:, 1].min() >= 31 and kg[:, 1].max() < 480 - 31
+
+
+def test_grid_falls_back_to_the_weak_threshold_on_blur(images):
+    blurred = cv2.GaussianBlur(images[0], (0, 0), 3.0)
+    kg, _ = extract(blurred, OrbConfig(detector="grid"))
+    ko, _ = extract(blurred, OrbConfig(detector="opencv"))
+    assert len(kg) == 1000 and len(ko) < 800
+    # without the fallback (weak threshold = strong threshold) it finds far fewer
+    kn, _ = extract(blurred, OrbConfig(detector="grid", min_fast_threshold=20))
+    assert len(kn) < len(kg)
+
+
+def test_level_shares_are_geometric_and_sum_up():
+    for cfg in (OrbConfig(), OrbConfig(n_features=2000, n_levels=4, scale_factor=1.5)):
+        s = level_shares(cfg)
+        assert s.sum() == cfg.n_features and len(s) == cfg.n_levels
+        np.testing.assert_allclose(s[1:-1] / s[:-2], 1 / cfg.scale_factor, rtol=0.05)
+
+
+def test_orientation_is_opencvs(images):
+    kps = cv2.ORB_create(500, nlevels=1).detect(images[1], None)
+    pts = np.array([k.pt for k in kps], np.float32)
+    diff = (_ic_angles(images[1], pts, 15) - np.array([k.angle for k in kps]) + 180) % 360 - 180
+    assert np.abs(diff).max() < 0.05
+
+
+def test_configs_of_old_maps_keep_opencvs_detector():
+    old = {"n_features": 1000, "scale_factor": 1.2, "n_levels": 8, "edge_threshold": 31,
+           "first_level": 0, "wta_k": 2, "score_type": "harris", "patch_size": 31,
+           "fast_threshold": 20}
+    assert OrbConfig.from_dict(old).detector == "opencv"
+    assert OrbConfig().detector == "grid"
+    cfg = OrbConfig(min_fast_threshold=5)
+    assert OrbConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.name == "orb-n1000-l8-grid"
+    with pytest.raises(ValueError):
+        OrbConfig(detector="sift")
+    with pytest.raises(ValueError):
+        OrbConfig(min_fast_threshold=30)
