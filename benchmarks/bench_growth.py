@@ -223,11 +223,8 @@ def lib_localize(localizer, image: np.ndarray) -> Answer:
 
 def lib_top_candidate(localizer, image: np.ndarray) -> Answer:
     """Verification off: the stored pose of the top retrieved frame (retrieval only)."""
-    from reloc.features import extract
-
     t = time.perf_counter()
-    _, desc = extract(image, localizer.data.orb_config)
-    cands = localizer.retriever.candidates(desc, top_k=localizer.config.top_k)
+    cands = localizer.retrieve(localizer.extract(image))
     total_ms = (time.perf_counter() - t) * 1e3
     if not cands:
         return Answer(None, None, total_ms)
