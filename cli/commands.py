@@ -92,6 +92,12 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
               default=1.2, show_default=True, help="ORB pyramid scale factor.")
 @click.option("--fast-threshold", type=click.IntRange(min=1, max=255), default=20,
               show_default=True, help="ORB FAST threshold.")
+@click.option("--detector", type=click.Choice(["grid", "opencv"]), default="grid",
+              show_default=True, help="Keypoint detector: grid (spread over the image, "
+              "ORB-SLAM's) or opencv (cv2.ORB's strongest corners).")
+@click.option("--min-fast-threshold", type=click.IntRange(min=1, max=255), default=None,
+              help="grid: FAST threshold in 30-pixel cells without a corner at "
+              "--fast-threshold [default: 7, or --fast-threshold if lower].")
 @click.option("--holdout-every", type=click.IntRange(min=1), default=None,
               help="Hold out frames with index % N == K (the queries of reloc evaluate).")
 @click.option("--holdout-offset", type=click.IntRange(min=0), default=0, show_default=True,
@@ -112,8 +118,8 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
 @click.option("--overwrite", is_flag=True, help="Replace an existing map.")
 @verbosity_options
 def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, fast_threshold,
-                  holdout_every, holdout_offset, range_text, stride, max_dt, index_kind, jobs,
-                  overwrite):
+                  detector, min_fast_threshold, holdout_every, holdout_offset, range_text,
+                  stride, max_dt, index_kind, jobs, overwrite):
     """Build a map of SEQUENCE_DIR (a TUM RGB-D sequence folder) into one HDF5 file."""
     from reloc.build import build_map, default_jobs, parse_range
     from reloc.features import OrbConfig
@@ -132,8 +138,14 @@ def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, 
             range_s = parse_range(range_text)
         except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="'--range'") from None
+    if min_fast_threshold is None:
+        min_fast_threshold = min(7, fast_threshold)
+    if min_fast_threshold > fast_threshold:
+        raise click.BadParameter(f"{min_fast_threshold} is above --fast-threshold "
+                                 f"({fast_threshold})", param_hint="'--min-fast-threshold'")
     orb = OrbConfig(n_features=features, n_levels=levels, scale_factor=scale_factor,
-                    fast_threshold=fast_threshold)
+                    fast_threshold=fast_threshold, detector=detector,
+                    min_fast_threshold=min_fast_threshold)
     with progress_bar(not _quiet(), desc="build-map") as wrap:
         report = build_map(
             sequence_dir, output, camera=camera, orb=orb, holdout_every=holdout_every or 0,
