@@ -36,9 +36,16 @@ def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
     from reloc.index import DEFAULT_INDEX
     from reloc.synth import synthesize_sequence
 
+    import hashlib
+    import json
+
+    from reloc.features import OrbConfig
+
     n_total = frames + frames // (every - 1)
     seq = workdir / f"synth_{n_total}"
-    map_path = workdir / f"synth_{n_total}-{DEFAULT_INDEX}.h5"
+    orb = OrbConfig()
+    tag = hashlib.sha1(json.dumps(orb.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
+    map_path = workdir / f"synth_{n_total}-{DEFAULT_INDEX}-{orb.name}-{tag}.h5"
     if not (seq / "rgb.txt").is_file():
         t = time.perf_counter()
         synthesize_sequence(seq, n_frames=n_total, seed=0, overwrite=True)

@@ -221,16 +221,67 @@ def _ic_angles(level: np.ndarray, pts: np.ndarray, radius: int) -> np.ndarray:
     return np.mod(np.degrees(np.arctan2(m[:, 1], m[:, 0])), 360.0)
 
 
+def _level_corners(inner: np.ndarray, config: OrbConfig, strong_first: bool
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    """FAST corners of one level (inside its border) with the fallback: a 30-pixel cell
+    that has a corner at ``fast_threshold`` keeps only those, the others keep their
+    corners at ``min_fast_threshold``. Returns points, scores and the fraction of cells
+    without a strong corner.
+
+    Two ways to the same corners (FAST's score is the largest threshold at which a
+    corner is still detected): one pass at the weak threshold, or (``strong_first``,
+    cheaper on richly textured images) a pass at the strong threshold and weak passes
+    over the runs of empty cells only."""
+    c = FALLBACK_CELL_PX
+    ny, nx = -(-inner.shape[0] // c), -(-inner.shape[1] // c)
+    weak_t, strong_t = config.min_fast_threshold, config.fast_threshold
+    if weak_t >= strong_t:
+        pts, score = _fast(inner, strong_t)
+        return pts, score, 0.0
+    found = np.zeros((ny, nx), bool)
+    if strong_first:
+        pts, score = _fast(inner, strong_t)
+        found[(pts[:, 1] // c).astype(np.int64), (pts[:, 0] // c).astype(np.int64)] = True
+        parts = [(pts, score)]
+        for cy in np.flatnonzero(~found.all(axis=1)):
+            edges = np.diff(np.concatenate([[1], found[cy].astype(np.int8), [1]]))
+            for cx0, cx1 in zip(np.flatnonzero(edges == -1), np.flatnonzero(edges == 1),
+                                strict=True):
+                ya, xa = max(cy * c - 3, 0), max(cx0 * c - 3, 0)
+                p, sc = _fast(inner[ya:(cy + 1) * c + 3, xa:cx1 * c + 3], weak_t)
+                p += np.array([xa, ya], np.float32)
+                inside = ((p[:, 1] >= cy * c) & (p[:, 1] < (cy + 1) * c)
+                          & (p[:, 0] >= cx0 * c) & (p[:, 0] < cx1 * c))
+                parts.append((p[inside], sc[inside]))
+        pts = np.concatenate([p for p, _ in parts])
+        score = np.concatenate([sc for _, sc in parts])
+        return pts, score, float(1.0 - found.mean())
+    pts, score = _fast(inner, weak_t)
+    if len(pts) == 0:
+        return pts, score, 1.0
+    cy = (pts[:, 1] // c).astype(np.int64)
+    cx = (pts[:, 0] // c).astype(np.int64)
+    strong = score >= strong_t
+    found[cy[strong], cx[strong]] = True
+    keep = strong | ~found[cy, cx]
+    return pts[keep], score[keep], float(1.0 - found.mean())
+
+
+STRONG_FIRST_HOLES = 0.1  # a coarser level with fewer empty cells: strong pass first
+
+
 def _grid_keypoints(gray: np.ndarray, config: OrbConfig) -> list[cv2.KeyPoint]:
-    """The ``grid`` detector's keypoints (level-0 coordinates, octave = level)."""
+    """The ``grid`` detector's keypoints (level-0 coordinates, octave = level). Levels
+    are processed coarse to fine, each choosing its FAST strategy by how many cells of
+    the coarser level had no strong corner (the texture is alike across scales)."""
     h0, w0 = gray.shape[:2]
     border = max(config.edge_threshold, config.patch_size // 2 + 1)
     shares = level_shares(config)
-    c = FALLBACK_CELL_PX
     out: list[cv2.KeyPoint] = []
-    level = gray
-    for lev in range(config.n_levels):
+    holes = 1.0
+    for lev in reversed(range(config.n_levels)):
         scale = config.scale_factor ** lev
+        level = gray
         if lev > 0:
             size = (int(round(w0 / scale)), int(round(h0 / scale)))
             level = cv2.resize(gray, size, interpolation=cv2.INTER_LINEAR)
@@ -239,19 +290,8 @@ def _grid_keypoints(gray: np.ndarray, config: OrbConfig) -> list[cv2.KeyPoint]:
             continue
         # FAST where the descriptor patch fits (3 more pixels for FAST's own circle)
         x0, y0 = border - 3, border - 3
-        inner = level[y0:h - y0, x0:w - x0]
-        # one FAST pass at the weak threshold; a 30-pixel cell that has a corner at the
-        # strong threshold keeps only those (FAST's score is the largest threshold at
-        # which a corner is still detected)
-        pts, score = _fast(inner, config.min_fast_threshold)
-        if len(pts) and config.min_fast_threshold < config.fast_threshold:
-            cid = ((pts[:, 1] // c).astype(np.int64) * (inner.shape[1] // c + 1)
-                   + (pts[:, 0] // c).astype(np.int64))
-            strong = score >= config.fast_threshold
-            has_strong = np.zeros(int(cid.max()) + 1, bool)
-            has_strong[cid[strong]] = True
-            keep = strong | ~has_strong[cid]
-            pts, score = pts[keep], score[keep]
+        pts, score, holes = _level_corners(level[y0:h - y0, x0:w - x0], config,
+                                           strong_first=holes <= STRONG_FIRST_HOLES)
         pts = pts + np.float32(x0)
         keep = ((pts[:, 0] >= border) & (pts[:, 0] < w - border)
                 & (pts[:, 1] >= border) & (pts[:, 1] < h - border))
@@ -266,5 +306,5 @@ def _grid_keypoints(gray: np.ndarray, config: OrbConfig) -> list[cv2.KeyPoint]:
         for k, a, r in zip(kps, angles.tolist(), score.tolist(), strict=True):
             k.angle = a
             k.response = r
-        out.extend(kps)
+        out[:0] = kps  # finest level first, as OpenCV orders them
     return out
