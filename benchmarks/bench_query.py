@@ -32,14 +32,13 @@ CACHE = Path(__file__).resolve().parent / ".cache"
 
 def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
     """Synthesize and build (once, cached in workdir) a map with ``frames`` mapped frames."""
-    from reloc.build import build_map, default_jobs
-    from reloc.index import DEFAULT_INDEX
-    from reloc.synth import synthesize_sequence
-
     import hashlib
     import json
 
+    from reloc.build import build_map, default_jobs
     from reloc.features import OrbConfig
+    from reloc.index import DEFAULT_INDEX
+    from reloc.synth import synthesize_sequence
 
     n_total = frames + frames // (every - 1)
     seq = workdir / f"synth_{n_total}"
