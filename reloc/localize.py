@@ -214,8 +214,7 @@ class Localization:
 class _Verified:
     """One candidate view after geometric verification."""
 
-    cand: Candidate  # with its matches that have a 3D point
-    n_matches: int  # all of its ratio-tested matches
+    cand: Candidate  # with all its ratio-tested matches
     hypothesis_inliers: int
     result: LocalMapResult
 
@@ -273,14 +272,13 @@ class Localizer:
         verified, reason = self.verify_candidates(feats, cands, watch)
         base["n_verified"] = len(verified)
         if not verified or verified[-1].result.n_inliers < cfg.min_inliers:
-            best = max(verified, key=lambda v: v.result.n_inliers, default=None)
-            if best is not None:
-                n = best.result.n_inliers
+            if verified:  # the one with most inliers is last
+                best = verified[-1]
                 base.update(self._best_view_fields(best, n_kp),
                             n_local_frames=best.result.n_frames,
                             position_std_m=best.result.position_std_m)
-                if reason is None or n > 0:
-                    reason = f"too few inliers (best view {n} < {cfg.min_inliers})"
+                reason = (f"too few inliers (best view {best.result.n_inliers} < "
+                          f"{cfg.min_inliers})")
             return self._answer(query, watch, STATUS_NO_MATCH, reason or "too few matches",
                                 **base)
         best = verified[-1]
@@ -320,15 +318,11 @@ class Localizer:
                                    max_distance=cfg.max_distance, knn=cfg.knn,
                                    mutual=cfg.mutual)
 
-    def match(self, feats: QueryFeatures, cand: Candidate) -> tuple[Candidate, int]:
-        """A candidate's full ratio-tested matches that have a 3D point, and the count
-        of all its ratio-tested matches."""
+    def match(self, feats: QueryFeatures, cand: Candidate) -> Candidate:
+        """A candidate with its full ratio-tested matches (all its descriptors)."""
         cfg = self.config
-        m = self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
-                                 max_distance=cfg.max_distance, mutual=cfg.mutual)
-        # (looked up per candidate: a map-wide mask would read every point at load)
-        ok = np.isfinite(self.data.features.depth_m[m.map_rows])
-        return m.subset(ok), m.n_matches
+        return self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
+                                    max_distance=cfg.max_distance, mutual=cfg.mutual)
 
     def verify_candidates(self, feats: QueryFeatures, cands: list[Candidate],
                           watch: _Stopwatch) -> tuple[list[_Verified], str | None]:
@@ -340,16 +334,17 @@ class Localizer:
         most_matches = 0
         reason = None
         for cand in cands:
-            m, n_all = self.match(feats, cand)
+            m = self.match(feats, cand)
             watch.lap("match")
-            most_matches = max(most_matches, n_all)
-            if cfg.min_match_ratio > 0 and n_all / len(feats) < cfg.min_match_ratio:
-                reason = (f"match ratio {n_all / len(feats):.2f} below "
+            if cfg.min_match_ratio > 0 and m.n_matches / len(feats) < cfg.min_match_ratio:
+                reason = (f"match ratio {m.n_matches / len(feats):.2f} below "
                           f"{cfg.min_match_ratio:.2f}")
                 continue
-            if m.n_matches < cfg.min_matches:
+            near = self.hypothesis_matches(m)
+            most_matches = max(most_matches, near.n_matches)
+            if near.n_matches < cfg.min_matches:
                 continue
-            v = self.verify(feats, m, n_all, known=[o.result for o in out])
+            v = self.verify(feats, m, near, known=[o.result for o in out])
             watch.lap("verify")
             if v is None:
                 reason = reason or "too few inliers (no candidate gave a PnP pose)"
@@ -359,19 +354,27 @@ class Localizer:
                 break
         out.sort(key=lambda v: v.result.n_inliers)  # the best last (stable: first of equals)
         if not out and reason is None:
-            reason = f"too few matches (best view {most_matches} < {cfg.min_matches})"
+            reason = (f"too few matches with a 3D point (best view {most_matches} < "
+                      f"{cfg.min_matches})")
         return out, reason
 
-    def verify(self, feats: QueryFeatures, cand: Candidate, n_all: int,
+    def hypothesis_matches(self, cand: Candidate) -> Candidate:
+        """The candidate's matches that may form a pose hypothesis: those with a 3D point
+        measured within ``hypothesis_max_depth_m`` (farther depth is too noisy)."""
+        # (looked up per candidate: a map-wide mask would read every point at load)
+        depth = self.data.features.depth_m[cand.map_rows]
+        return cand.subset(depth <= self.config.hypothesis_max_depth_m)  # NaN is False
+
+    def verify(self, feats: QueryFeatures, cand: Candidate, near: Candidate,
                known: list[LocalMapResult] = ()) -> _Verified | None:
-        """PnP hypothesis from one candidate's matches, then (``local_map``) the check
-        against the mapped views near it. None without a hypothesis, or when the
-        hypothesis lies within 5 cm and 3 degrees of a ``known`` verified pose."""
+        """PnP hypothesis from a candidate's ``hypothesis_matches`` (``near``), then
+        (``local_map``) the check against the mapped views near it. None without a
+        hypothesis, or when the hypothesis lies within 5 cm and 3 degrees of a ``known``
+        verified pose."""
         cfg = self.config
         K = self.camera.K
-        cand = cand.subset(self.data.features.depth_m[cand.map_rows] <= cfg.hypothesis_max_depth_m)
-        X = self.data.features.points_world[cand.map_rows]
-        hyp = solve_pnp(X, feats.undist[cand.query_idx], K, ransac_px=cfg.pnp_ransac_px,
+        X = self.data.features.points_world[near.map_rows]
+        hyp = solve_pnp(X, feats.undist[near.query_idx], K, ransac_px=cfg.pnp_ransac_px,
                         iterations=cfg.pnp_iterations)
         if hyp is None or hyp.n_inliers < min(cfg.min_hypothesis_inliers, cfg.min_inliers):
             return None
@@ -380,27 +383,26 @@ class Localizer:
                                  cam_from_world_to_tum(k.R_cam_world, k.t_cam_world))
             if te < 0.05 and re < 3.0:
                 return None
-        seed = np.stack([cand.query_idx[hyp.inliers], cand.map_rows[hyp.inliers],
-                         cand.distances[hyp.inliers]], axis=1)
+        seed = np.stack([near.query_idx[hyp.inliers], near.map_rows[hyp.inliers],
+                         near.distances[hyp.inliers]], axis=1)
         if not cfg.local_map:
             inl = np.ones(len(seed), bool)
             res = LocalMapResult(hyp.R_cam_world, hyp.t_cam_world, seed[:, :2], inl, 1)
-            return _Verified(cand, n_all, hyp.n_inliers, res)
+            return _Verified(cand, hyp.n_inliers, res)
         frames = localmap.local_frames(self.data, hyp.t_world_cam, cand.frame,
                                        max_frames=cfg.local_map_frames)
         res = localmap.verify(feats, self.data, frames, seed, hyp.R_cam_world, hyp.t_cam_world,
                               K, (self.camera.width, self.camera.height),
                               radii_px=cfg.search_radii_px, max_distance=cfg.max_distance,
                               inlier_px=cfg.pnp_ransac_px)
-        return _Verified(cand, n_all, hyp.n_inliers, res)
+        return _Verified(cand, hyp.n_inliers, res)
 
     def relative_pose(self, feats: QueryFeatures, cand: Candidate
                       ) -> tuple[RelativePose | None, RelativePose | None]:
         """Homography and essential matrix from the best view's ratio-tested matches
         (at most ``MAX_TWO_VIEW_POINTS``), each fitted with its own RANSAC."""
         cfg = self.config
-        m = self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
-                                 max_distance=cfg.max_distance, mutual=cfg.mutual)
+        m = cand
         sel = np.arange(m.n_matches)
         if len(sel) > MAX_TWO_VIEW_POINTS:
             sel = np.linspace(0, len(sel) - 1, MAX_TWO_VIEW_POINTS).astype(int)
@@ -436,7 +438,7 @@ class Localizer:
 
     def _best_view_fields(self, v: _Verified, n_kp: int) -> dict[str, Any]:
         return {"best_frame": v.cand.frame, "best_frame_info": self.frame_info(v.cand.frame),
-                "n_matches": v.n_matches, "match_ratio": v.n_matches / n_kp,
+                "n_matches": v.cand.n_matches, "match_ratio": v.cand.n_matches / n_kp,
                 "n_inliers_best_view": v.hypothesis_inliers, "n_inliers": v.result.n_inliers}
 
     def _rmse(self, res: LocalMapResult, feats: QueryFeatures) -> float | None:
