@@ -332,3 +332,15 @@ def test_photometric_consistency(synth_seq):
     diff_shifted = np.abs(sample(g5, dx=1.0) - g0.reshape(-1))[visible]
     assert np.median(diff) < 1.5
     assert diff.mean() < 0.4 * diff_shifted.mean()
+
+
+def test_sequence_folder_gets_the_umask_permissions(tmp_path):
+    import os
+
+    from reloc.synth import synthesize_sequence
+
+    umask = os.umask(0)
+    os.umask(umask)
+    out = tmp_path / "seq"
+    synthesize_sequence(out, n_frames=2, seed=1)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask  # not mkdtemp's 0700

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import shutil
 import tempfile
 import time
@@ -321,6 +322,10 @@ def synthesize_sequence(
     try:
         parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=parent))
+        # mkdtemp makes the folder 0700; the sequence gets the umask's permissions instead
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)
     except OSError as exc:
         raise SequenceError(f"cannot create folder: {exc.strerror or exc}", where=parent) from exc
     try:
