@@ -24,7 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import REPO_DIR, RESULTS_DIR, print_table, shared_data_dir, write_json
+from benchmarks.common import (
+    REPO_DIR,
+    RESULTS_DIR,
+    configure_process,
+    print_table,
+    shared_data_dir,
+    write_json,
+)
 
 SEQUENCES = ("rgbd_dataset_freiburg1_xyz", "rgbd_dataset_freiburg3_teddy")
 HOLDOUT_EVERY = 5
@@ -82,6 +89,7 @@ def paired_ratio(a: np.ndarray, b: np.ndarray, n: int = 2000, seed: int = 0):
 
 
 def main(argv: list[str] | None = None) -> None:
+    configure_process()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ref", default="9fa8207", help="the earlier release (a git ref)")
     ap.add_argument("--data", type=Path, default=shared_data_dir())
