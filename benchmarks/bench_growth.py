@@ -100,11 +100,11 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.common import (
     RESULTS_DIR,
+    configure_process,
     git_state,
     median,
     percentile,
     print_table,
-    run_started,
     shared_data_dir,
     write_json,
 )
@@ -698,12 +698,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--real-map", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--distractor-map", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    configure_process()  # before faiss loads; the role subprocesses inherit the setting
     workers = {"build": build_worker, "query": query_worker, "check": check_worker}
     if args.role:
         print(json.dumps(workers[args.role](args)))
         return
 
-    run_started()
     t_run = time.perf_counter()
     sizes = sorted(int(s) for s in args.sizes.split(",") if s.strip())
     with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
