@@ -103,14 +103,12 @@ def _optical_axes(poses: np.ndarray) -> np.ndarray:
     return np.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)], axis=1)
 
 
-def _frame_rows(data: MapData, frames: np.ndarray, max_depth_m: float
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Feature rows of ``frames`` that have a 3D point measured at most ``max_depth_m``
-    away, and the frame of each."""
+def _frame_rows(data: MapData, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Feature rows of ``frames`` that have a 3D point, and the frame of each."""
     off = data.feature_offsets
     rows = np.concatenate([np.arange(off[f], off[f + 1]) for f in frames])
     owner = np.repeat(frames, [off[f + 1] - off[f] for f in frames])
-    ok = data.features.depth_m[rows] <= max_depth_m  # NaN (no depth) compares False
+    ok = np.isfinite(data.features.depth_m[rows])
     return rows[ok], owner[ok]
 
 
@@ -118,7 +116,6 @@ def search_by_projection(
     query: QueryFeatures, data: MapData, frames: np.ndarray, R_cam_world: np.ndarray,
     t_cam_world: np.ndarray, K: np.ndarray, image_size: tuple[int, int], *,
     radius_px: float, max_distance: int = 64, ratio: float = 0.9,
-    max_depth_m: float = np.inf,
 ) -> np.ndarray:
     """Matches (P, 3) of (query_idx, map_row, Hamming distance) found by projecting the
     3D points of ``frames`` into the query with the pose (see the module docstring).
@@ -127,7 +124,7 @@ def search_by_projection(
     if len(query) == 0 or len(frames) == 0:
         return empty
     orb = data.orb_config
-    rows, owner = _frame_rows(data, frames, max_depth_m)
+    rows, owner = _frame_rows(data, frames)
     X = np.asarray(data.features.points_world[rows], np.float64)
     Xc = X @ R_cam_world.T + t_cam_world
     z = Xc[:, 2]
@@ -228,7 +225,7 @@ def verify(
     query: QueryFeatures, data: MapData, frames: np.ndarray, seed_pairs: np.ndarray,
     R_cam_world: np.ndarray, t_cam_world: np.ndarray, K: np.ndarray,
     image_size: tuple[int, int], *, radii_px: tuple[float, ...] = (10.0, 3.0),
-    max_distance: int = 64, inlier_px: float = 3.0, max_depth_m: float = np.inf,
+    max_distance: int = 64, inlier_px: float = 3.0,
 ) -> LocalMapResult:
     """Pool ``seed_pairs`` (P, 3) (query_idx, map_row, distance) -- the hypothesis'
     inlier matches -- with matches found by projection, refine, search again with
@@ -242,8 +239,7 @@ def verify(
     position_std = np.inf
     for radius in radii_px:
         found = search_by_projection(query, data, frames, R, t, K, image_size,
-                                     radius_px=radius, max_distance=max_distance,
-                                     max_depth_m=max_depth_m)
+                                     radius_px=radius, max_distance=max_distance)
         pairs = best_reprojecting(np.concatenate([pairs[inl], found]), query, data, K, R, t)
         if len(pairs) < 6:
             break
