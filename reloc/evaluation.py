@@ -48,7 +48,7 @@ from reloc import metrics
 from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import EvaluationError
-from reloc.geometry import camera_to_world, pose_errors, quat_angle_deg, world_to_camera
+from reloc.geometry import cam_from_world, camera_to_world, pose_errors, quat_angle_deg
 from reloc.images import IMAGE_SUFFIXES, read_depth, read_gray, sample_depth_m
 from reloc.localize import (
     Localization,
@@ -320,6 +320,8 @@ def _best_view_gt(localizer: Localizer, result: Localization) -> np.ndarray:
 
 
 OVERLAP_STRIDE_PX = 8  # the query's depth image is sampled every 8th pixel for overlaps
+OVERLAP_RADIUS_M = 10.0  # mapped views farther from the query are not scanned for overlap
+_OVERLAP_CHUNK = 64
 
 
 def view_overlaps(depth_raw: np.ndarray, query_camera: Camera, gt_t_world_cam: np.ndarray,
@@ -334,29 +336,34 @@ def view_overlaps(depth_raw: np.ndarray, query_camera: Camera, gt_t_world_cam: n
     ys, xs = np.mgrid[stride_px // 2:h:stride_px, stride_px // 2:w:stride_px]
     raw = depth_raw[ys, xs].reshape(-1)
     ok = raw > 0
+    poses = np.asarray(map_poses, np.float64).reshape(-1, 7)
     if not ok.any():
-        return np.full(len(map_poses), np.nan)
+        return np.full(len(poses), np.nan)
     px = np.stack([xs.reshape(-1)[ok], ys.reshape(-1)[ok]], axis=1).astype(np.float64)
     pts = query_camera.backproject(query_camera.undistort_points(px),
                                    raw[ok] / query_camera.depth_scale)
     X = camera_to_world(pts, gt_t_world_cam)
-    out = np.empty(len(map_poses))
     K = map_camera.K
-    for f, pose in enumerate(np.asarray(map_poses, np.float64)):
-        Xc = world_to_camera(X, pose)
-        z = Xc[:, 2]
+    out = np.empty(len(poses))
+    for lo in range(0, len(poses), _OVERLAP_CHUNK):
+        chunk = poses[lo:lo + _OVERLAP_CHUNK]
+        R_wc = np.stack([cam_from_world(p)[0].T for p in chunk])  # (C, 3, 3) world <- cam
+        Xc = np.einsum("pk,ckj->cpj", X, R_wc) - np.einsum("ck,ckj->cj", chunk[:, :3],
+                                                           R_wc)[:, None, :]
+        z = Xc[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = K[0, 0] * Xc[:, 0] / z + K[0, 2]
-            v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
+            u = K[0, 0] * Xc[..., 0] / z + K[0, 2]
+            v = K[1, 1] * Xc[..., 1] / z + K[1, 2]
         inside = (z > 0) & (u >= 0) & (u < map_camera.width) & (v >= 0) & \
             (v < map_camera.height)
-        out[f] = inside.mean()
+        out[lo:lo + len(chunk)] = inside.mean(axis=1)
     return out
 
 
 def _difficulty(rec: QueryRecord, data: MapData, depth: np.ndarray | None,
                 camera: Camera) -> None:
-    """The nearest mapped view and the view overlaps of a query (ground truth)."""
+    """The nearest mapped view and the view overlaps of a query (ground truth): of the
+    best view, and the largest of the mapped views within ``OVERLAP_RADIUS_M``."""
     poses = np.asarray(data.frames.t_world_cam, np.float64)
     gt = rec.gt_t_world_cam
     dist = np.linalg.norm(poses[:, :3] - gt[:3], axis=1)
@@ -365,12 +372,16 @@ def _difficulty(rec: QueryRecord, data: MapData, depth: np.ndarray | None,
     rec.nearest_view_deg = quat_angle_deg(poses[near, 3:7], gt[3:7])
     if depth is None:
         return
-    ov = view_overlaps(depth, camera, gt, poses, data.camera)
+    scan = np.flatnonzero(dist <= OVERLAP_RADIUS_M)
+    best_view = rec.result.best_frame
+    if best_view is not None and best_view not in scan:
+        scan = np.append(scan, best_view)
+    ov = view_overlaps(depth, camera, gt, poses[scan], data.camera)
     if np.isfinite(ov).any():
-        best = int(np.nanargmax(ov))
-        rec.overlap_max, rec.overlap_max_frame = float(ov[best]), best
-        if rec.result.best_frame is not None:
-            rec.overlap_best_view = float(ov[rec.result.best_frame])
+        i = int(np.nanargmax(ov))
+        rec.overlap_max, rec.overlap_max_frame = float(ov[i]), int(scan[i])
+        if best_view is not None:
+            rec.overlap_best_view = float(ov[np.flatnonzero(scan == best_view)[0]])
 
 
 def _run_query(localizer: Localizer, root: Path, frame: Frame) -> QueryRecord:
