@@ -104,14 +104,19 @@ class OrbConfig:
 _local = threading.local()
 
 
-def _detector(config: OrbConfig) -> cv2.ORB:
-    cache = getattr(_local, "orbs", None)
+def _per_thread(key: Any, make: Any) -> Any:
+    """An OpenCV detector for ``key``, one per thread (they are not thread-safe)."""
+    cache = getattr(_local, "cache", None)
     if cache is None:
-        cache = _local.orbs = {}
-    orb = cache.get(config)
-    if orb is None:
-        orb = cache[config] = config.create()
-    return orb
+        cache = _local.cache = {}
+    obj = cache.get(key)
+    if obj is None:
+        obj = cache[key] = make()
+    return obj
+
+
+def _detector(config: OrbConfig) -> cv2.ORB:
+    return _per_thread(config, config.create)
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:
@@ -155,10 +160,9 @@ def level_shares(config: OrbConfig) -> np.ndarray:
     return shares
 
 
-def _fast(level: np.ndarray, threshold: int, mask: np.ndarray | None = None
-          ) -> tuple[np.ndarray, np.ndarray]:
+def _fast(level: np.ndarray, threshold: int) -> tuple[np.ndarray, np.ndarray]:
     """FAST corners (x, y) (K, 2) float32 and scores (K,) of a level image."""
-    kps = _fast_detector(threshold).detect(level, mask)
+    kps = _fast_detector(threshold).detect(level, None)
     if not kps:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
     return (np.asarray(cv2.KeyPoint_convert(kps), np.float32).reshape(-1, 2),
@@ -166,13 +170,8 @@ def _fast(level: np.ndarray, threshold: int, mask: np.ndarray | None = None
 
 
 def _fast_detector(threshold: int) -> cv2.FastFeatureDetector:
-    cache = getattr(_local, "fast", None)
-    if cache is None:
-        cache = _local.fast = {}
-    det = cache.get(threshold)
-    if det is None:
-        det = cache[threshold] = cv2.FastFeatureDetector_create(threshold, True)
-    return det
+    return _per_thread(("fast", threshold),
+                       lambda: cv2.FastFeatureDetector_create(threshold, True))
 
 
 def _spread(pts: np.ndarray, score: np.ndarray, n: int, width: int, height: int) -> np.ndarray:

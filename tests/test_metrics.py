@@ -7,20 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from reloc import metrics
-
-
-def _q(axis, deg) -> np.ndarray:
-    """xyzw quaternion of a rotation by ``deg`` about ``axis``."""
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    return Rotation.from_rotvec(np.radians(deg) * axis).as_quat()
-
-
-def _pose(xyz, q) -> np.ndarray:
-    return np.concatenate([np.asarray(xyz, float), np.asarray(q, float)])
-
 
 # -------------------------------------------------------------------- statistics
 
