@@ -52,7 +52,8 @@ def matching_options(func):
         click.option("--min-matches", type=click.IntRange(min=4), default=15,
                      show_default=True, help="Matches a candidate needs to be verified."),
         click.option("--min-inliers", type=click.IntRange(min=4), default=50,
-                     show_default=True, help="PnP inliers needed to accept a pose."),
+                     show_default=True,
+                     help="Distinct inlier keypoints (over the local map) to accept a pose."),
         click.option("--min-match-ratio", type=FiniteFloatRange(min=0.0, max=1.0), default=0.0,
                      show_default=True, help="Seed paper's rule: no match below this fraction "
                      "of matched keypoints (0=off)."),

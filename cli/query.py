@@ -73,7 +73,8 @@ def format_human(d: dict) -> str:
         lines.append(f"best view    map frame {bf['map_frame']} (sequence index {bf['index']}, "
                      f"t={bf['timestamp']:.6f}, {bf['rgb']})")
     lines.append(f"features     {d['n_keypoints']} keypoints, {d['n_matches']} matches to the "
-                 f"best view (ratio {d['match_ratio']:.2f}), {d['n_inliers']} PnP inliers")
+                 f"best view (ratio {d['match_ratio']:.2f}), {d['n_inliers']} inlier keypoints "
+                 f"over {d['n_local_frames']} mapped views")
     if d.get("pose"):
         p = d["pose"]
         lines.append(f"position     t_world_cam {_fmt_vec(p['t_world_cam'])} m")
