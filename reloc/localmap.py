@@ -34,6 +34,7 @@ from reloc.matching import hamming_distances
 
 ROTATION_BINS = 30
 MIN_VIEW_COS = 0.5  # a point is matched only if seen within 60 degrees of its mapped direction
+_EMPTY = np.zeros(0, np.int64)
 
 
 @dataclass(frozen=True)
@@ -112,65 +113,111 @@ def _frame_rows(data: MapData, frames: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return rows[ok], owner[ok]
 
 
+class ProjectionSearch:
+    """Search by projection over the 3D points of ``frames`` (see the module docstring).
+
+    The map side (points, their mapped views, levels, descriptors) is gathered once.
+    ``search`` with a pose finds the candidate pairs (map point, query keypoint) within
+    the window, at a compatible level, with their Hamming distances; it keeps them, so
+    that a later ``search`` with a window no wider than that one's (under a refined pose,
+    which moves the projections by far less than the window) re-selects among them
+    instead of searching the image again.
+    """
+
+    def __init__(self, query: QueryFeatures, data: MapData, frames: np.ndarray,
+                 K: np.ndarray, image_size: tuple[int, int]):
+        self.query, self.K, self.image_size = query, K, image_size
+        self.scale_factor = float(data.orb_config.scale_factor)
+        self.n_levels = int(data.orb_config.n_levels)
+        self.rows, owner = _frame_rows(data, frames) if len(frames) else (_EMPTY, _EMPTY)
+        feats = data.features
+        self.X = np.asarray(feats.points_world[self.rows], np.float64)
+        # the direction each point was mapped from, and its level and depth there
+        dm = self.X - np.asarray(data.frames.t_world_cam, np.float64)[owner, :3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.dir_m = dm / np.linalg.norm(dm, axis=1, keepdims=True)
+        kp = feats.keypoints[self.rows]
+        self.level_m = kp[:, 4].astype(np.float64)
+        self.angle_m = kp[:, 3].astype(np.float64)
+        self.log_depth_m = np.log(np.asarray(feats.depth_m[self.rows], np.float64))
+        self._descriptors = feats.descriptors
+        self._pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._pairs_radius = 0.0
+
+    def project(self, R_cam_world: np.ndarray, t_cam_world: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Under a pose: mask (M,) of the points that may be matched (in front, inside
+        the image, seen within 60 degrees of their mapped direction, at an existing
+        level), their pixels (M, 2) and predicted levels (M,) int."""
+        Xc = self.X @ R_cam_world.T + t_cam_world
+        z = Xc[:, 2]
+        w, h = self.image_size
+        K = self.K
+        centre_q = -R_cam_world.T @ t_cam_world
+        dq = self.X - centre_q
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([K[0, 0] * Xc[:, 0] / z + K[0, 2], K[1, 1] * Xc[:, 1] / z + K[1, 2]],
+                          axis=1)
+            cos = np.einsum("ij,ij->i", dq, self.dir_m) / np.linalg.norm(dq, axis=1)
+            level_f = self.level_m + (self.log_depth_m - np.log(z)) / np.log(self.scale_factor)
+            ok = ((z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0)
+                  & (uv[:, 1] < h) & (cos >= MIN_VIEW_COS) & (level_f > -1.0)
+                  & (level_f < self.n_levels))
+        pred = np.clip(np.rint(np.nan_to_num(level_f)), 0, self.n_levels - 1).astype(np.int64)
+        return ok, uv, pred
+
+    def search(self, R_cam_world: np.ndarray, t_cam_world: np.ndarray, *, radius_px: float,
+               max_distance: int = 64, ratio: float = 0.9) -> np.ndarray:
+        """Matches (P, 3) of (query_idx, map_row, Hamming distance) under the pose. A
+        query keypoint may be matched by several map points (of several views)."""
+        query = self.query
+        if len(query) == 0 or len(self.rows) == 0:
+            return np.zeros((0, 3), np.int64)
+        ok, uv, pred = self.project(R_cam_world, t_cam_world)
+        radius = radius_px * self.scale_factor ** pred
+        q_oct = query.octave
+        if self._pairs is not None and radius_px <= self._pairs_radius:
+            p_idx, q_idx, d = self._pairs
+            diff = uv[p_idx] - query.undist[q_idx]
+            keep = (ok[p_idx] & (np.abs(q_oct[q_idx] - pred[p_idx]) <= 1)
+                    & (np.einsum("ij,ij->i", diff, diff) <= radius[p_idx] ** 2))
+            p_idx, q_idx, d = p_idx[keep], q_idx[keep], d[keep]
+        else:
+            vis = np.flatnonzero(ok)
+            p_idx, q_idx = _pairs_within(uv[vis], radius[vis], query.undist)
+            p_idx = vis[p_idx]
+            keep = np.abs(q_oct[q_idx] - pred[p_idx]) <= 1
+            p_idx, q_idx = p_idx[keep], q_idx[keep]
+            d = hamming_distances(self._descriptors[self.rows[p_idx]],
+                                  query.descriptors[q_idx])
+            self._pairs, self._pairs_radius = (p_idx, q_idx, d), float(radius_px)
+        if len(p_idx) == 0:
+            return np.zeros((0, 3), np.int64)
+        # per projected point: best and second best query keypoint (d <= 256 < 512)
+        order = np.argsort(p_idx * 512 + d, kind="stable")
+        p_idx, q_idx, d = p_idx[order], q_idx[order], d[order]
+        starts = np.flatnonzero(np.concatenate([[True], p_idx[1:] != p_idx[:-1]]))
+        has_second = np.diff(np.append(starts, len(p_idx))) > 1
+        second = np.where(has_second, starts + 1, starts)
+        best = starts
+        same_level = q_oct[q_idx[second]] == q_oct[q_idx[best]]
+        good = (d[best] <= max_distance) & ~(has_second & same_level
+                                             & (d[best] >= ratio * d[second]))
+        best = best[good]
+        rot_ok = _rotation_consistent(query.angle_deg[q_idx[best]], self.angle_m[p_idx[best]])
+        best = best[rot_ok]
+        return np.stack([q_idx[best], self.rows[p_idx[best]], d[best]], axis=1).astype(np.int64)
+
+
 def search_by_projection(
     query: QueryFeatures, data: MapData, frames: np.ndarray, R_cam_world: np.ndarray,
     t_cam_world: np.ndarray, K: np.ndarray, image_size: tuple[int, int], *,
     radius_px: float, max_distance: int = 64, ratio: float = 0.9,
 ) -> np.ndarray:
     """Matches (P, 3) of (query_idx, map_row, Hamming distance) found by projecting the
-    3D points of ``frames`` into the query with the pose (see the module docstring).
-    A query keypoint may be matched by several map points (of several views)."""
-    empty = np.zeros((0, 3), np.int64)
-    if len(query) == 0 or len(frames) == 0:
-        return empty
-    orb = data.orb_config
-    rows, owner = _frame_rows(data, frames)
-    X = np.asarray(data.features.points_world[rows], np.float64)
-    Xc = X @ R_cam_world.T + t_cam_world
-    z = Xc[:, 2]
-    w, h = image_size
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * Xc[:, 0] / z + K[0, 2]
-        v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
-    # viewing direction against the direction the point was mapped from
-    centre_q = -R_cam_world.T @ t_cam_world
-    centre_m = np.asarray(data.frames.t_world_cam, np.float64)[owner, :3]
-    dq, dm = X - centre_q, X - centre_m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cos = (dq * dm).sum(1) / (np.linalg.norm(dq, axis=1) * np.linalg.norm(dm, axis=1))
-        level_f = (data.features.keypoints[rows, 4].astype(np.float64)
-                   + np.log(data.features.depth_m[rows] / z) / np.log(orb.scale_factor))
-    ok = ((z > 0.05) & (u >= 0) & (u < w) & (v >= 0) & (v < h) & (cos >= MIN_VIEW_COS)
-          & (level_f > -1.0) & (level_f < orb.n_levels))
-    if not ok.any():
-        return empty
-    rows, uv = rows[ok], np.stack([u[ok], v[ok]], axis=1)
-    pred = np.clip(np.rint(level_f[ok]), 0, orb.n_levels - 1).astype(np.int64)
-    q_oct = query.octave
-    radius = radius_px * orb.scale_factor ** pred
-    p_idx, q_idx = _pairs_within(uv, radius, query.undist)
-    keep = np.abs(q_oct[q_idx] - pred[p_idx]) <= 1
-    p_idx, q_idx = p_idx[keep], q_idx[keep]
-    if len(p_idx) == 0:
-        return empty
-    d = hamming_distances(data.features.descriptors[rows[p_idx]], query.descriptors[q_idx])
-    # per projected point: best and second best query keypoint (d <= 256 < 512)
-    order = np.argsort(p_idx * 512 + d, kind="stable")
-    p_idx, q_idx, d = p_idx[order], q_idx[order], d[order]
-    first = np.concatenate([[True], p_idx[1:] != p_idx[:-1]])
-    starts = np.flatnonzero(first)
-    best = starts
-    has_second = np.concatenate([starts[1:], [len(p_idx)]]) - starts > 1
-    second = np.where(has_second, starts + 1, starts)
-    good = d[best] <= max_distance
-    same_level = q_oct[q_idx[second]] == q_oct[q_idx[best]]
-    good &= ~(has_second & same_level & (d[best] >= ratio * d[second]))
-    best = best[good]
-    m = np.stack([q_idx[best], rows[p_idx[best]], d[best]], axis=1).astype(np.int64)
-    rot_ok = _rotation_consistent(query.angle_deg[m[:, 0]],
-                                  data.features.keypoints[m[:, 1], 3].astype(np.float64))
-    m = m[rot_ok]
-    return m
+    3D points of ``frames`` into the query with the pose (``ProjectionSearch``)."""
+    return ProjectionSearch(query, data, frames, K, image_size).search(
+        R_cam_world, t_cam_world, radius_px=radius_px, max_distance=max_distance, ratio=ratio)
 
 
 GRID_CELL_PX = 16.0
@@ -237,9 +284,9 @@ def verify(
     pairs = seeds
     inl = np.ones(len(pairs), bool)
     position_std = np.inf
+    search = ProjectionSearch(query, data, frames, K, image_size)
     for radius in radii_px:
-        found = search_by_projection(query, data, frames, R, t, K, image_size,
-                                     radius_px=radius, max_distance=max_distance)
+        found = search.search(R, t, radius_px=radius, max_distance=max_distance)
         pairs = best_reprojecting(np.concatenate([pairs[inl], found]), query, data, K, R, t)
         if len(pairs) < 6:
             break
