@@ -220,38 +220,44 @@ def search_by_projection(
         R_cam_world, t_cam_world, radius_px=radius_px, max_distance=max_distance, ratio=ratio)
 
 
-GRID_CELL_PX = 16.0
+BAND_PX = 8  # _pairs_within: height of the bands the targets are sorted into
 
 
 def _pairs_within(points: np.ndarray, radius: np.ndarray, targets: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """All (i, j) with |points[i] - targets[j]| <= radius[i] (pixels), as two index arrays
-    sorted by i. The targets are sorted into rows of ``GRID_CELL_PX`` and by x within a
-    row; each point scans the rows its disc touches, a binary search per row."""
+    sorted by i. The targets are sorted into horizontal bands of ``BAND_PX`` and by x
+    within a band; a table counts, per band and integer x, the targets left of x, so
+    each point finds the targets of every band its disc touches by two look-ups
+    (a superset, cut to the disc at the end)."""
     if len(points) == 0 or len(targets) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    c = GRID_CELL_PX
-    t_row = np.floor(targets[:, 1] / c).astype(np.int64)
-    span = 1 << 20  # x stays below 2^20 / 2 pixels
-    t_key = t_row * span + np.clip(targets[:, 0], -span / 4, span / 4) + span / 2
-    order = np.argsort(t_key, kind="stable")
-    t_key = t_key[order]
+    tx, ty = targets[:, 0].astype(np.float64), targets[:, 1].astype(np.float64)
+    x0 = int(np.floor(min(tx.min(), 0.0)))  # table columns: x - x0 in [0, width]
+    width = int(np.floor(tx.max())) - x0 + 2
+    y0 = int(np.floor(ty.min() / BAND_PX))
+    band = np.floor(ty / BAND_PX).astype(np.int64) - y0
+    n_bands = int(band.max()) + 1
+    col = np.floor(tx).astype(np.int64) - x0  # in [0, width - 2]
+    order = np.lexsort((tx, band))
+    # left[b, c]: targets (in ``order``) before band b, plus those of band b with col < c
+    counts = np.zeros((n_bands, width), np.int64)
+    np.add.at(counts, (band, col + 1), 1)
+    left = np.cumsum(counts.ravel()).reshape(n_bands, width)
     r = radius.astype(np.float64)
-    row0 = np.floor((points[:, 1] - r) / c).astype(np.int64)
-    row1 = np.floor((points[:, 1] + r) / c).astype(np.int64)
-    n_rows = row1 - row0 + 1
-    pi = np.repeat(np.arange(len(points)), n_rows)
-    rows = np.repeat(row0, n_rows) + (np.arange(len(pi)) - np.repeat(np.cumsum(n_rows) - n_rows,
-                                                                      n_rows))
-    x = np.clip(points[pi, 0], -span / 4, span / 4) + span / 2
-    lo = np.searchsorted(t_key, rows * span + x - r[pi], side="left")
-    hi = np.searchsorted(t_key, rows * span + x + r[pi], side="right")
-    count = hi - lo
+    px, py = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
+    b0 = np.maximum(np.floor((py - r) / BAND_PX).astype(np.int64) - y0, 0)
+    b1 = np.minimum(np.floor((py + r) / BAND_PX).astype(np.int64) - y0, n_bands - 1)
+    n_b = np.maximum(b1 - b0 + 1, 0)
+    pi = np.repeat(np.arange(len(points)), n_b)
+    bands = np.arange(len(pi)) + np.repeat(b0 - (np.cumsum(n_b) - n_b), n_b)
+    c_lo = np.clip(np.floor(px[pi] - r[pi]).astype(np.int64) - x0, 0, width - 1)
+    c_hi = np.clip(np.floor(px[pi] + r[pi]).astype(np.int64) - x0 + 1, 0, width - 1)
+    lo, hi = left[bands, c_lo], left[bands, c_hi]
+    count = np.maximum(hi - lo, 0)
     i = np.repeat(pi, count)
-    j = order[np.repeat(lo, count) + (np.arange(int(count.sum()))
-                                      - np.repeat(np.cumsum(count) - count, count))]
-    ok = ((points[i, 0] - targets[j, 0]) ** 2 + (points[i, 1] - targets[j, 1]) ** 2
-          <= r[i] ** 2)
+    j = order[np.arange(int(count.sum())) + np.repeat(lo - (np.cumsum(count) - count), count)]
+    ok = (px[i] - tx[j]) ** 2 + (py[i] - ty[j]) ** 2 <= r[i] ** 2
     return i[ok], j[ok]
 
 

@@ -67,6 +67,8 @@ _EMPTY = np.zeros(0, np.int64)
 
 if hasattr(np, "bitwise_count"):  # numpy >= 2.0
     def _popcount_rows(x: np.ndarray) -> np.ndarray:
+        if x.shape[-1] % 8 == 0 and x.flags.c_contiguous:  # 8 bytes per count
+            x = x.view(np.uint64)
         return np.bitwise_count(x).sum(axis=-1, dtype=np.int32)
 else:  # pragma: no cover - numpy 1.x
     _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], np.int32)
