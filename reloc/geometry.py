@@ -357,6 +357,7 @@ def refine_pose(
         return Xc, r
 
     for _ in range(rounds):
+        converged = False
         for _ in range(iterations):
             Xc, r = residuals(R, t)
             use = inl & np.isfinite(r).all(axis=1)
@@ -377,11 +378,14 @@ def refine_pose(
             R = dR @ R
             t = dR @ t + step[3:]
             if np.abs(step).max() < 1e-7:  # (0.1 urad, 0.1 um)
+                converged = True
                 break
         _, r = residuals(R, t)
         with np.errstate(invalid="ignore"):
-            inl = (r ** 2).sum(axis=1) <= chi2
-        if inl.sum() < 4:
+            new_inl = (r ** 2).sum(axis=1) <= chi2
+        settled = converged and np.array_equal(new_inl, inl)
+        inl = new_inl
+        if settled or inl.sum() < 4:  # (converged on the same inliers: no round would move)
             break
     cov = np.full((6, 6), np.inf)
     if inl.sum() >= 4:
