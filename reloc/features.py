@@ -29,6 +29,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from reloc.workers import background
+
 KEYPOINT_COLUMNS = ("x", "y", "size", "angle", "octave", "response")
 DESCRIPTOR_BYTES = 32
 DETECTORS = ("grid", "opencv")
@@ -128,24 +130,58 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
-def extract(image: np.ndarray, config: OrbConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+def extract(image: np.ndarray, config: OrbConfig | None = None, *,
+            threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """ORB keypoints and descriptors of an image (gray or BGR, uint8).
 
     Returns keypoints (N, 6) float32 (``KEYPOINT_COLUMNS``) and descriptors
-    (N, 32) uint8; N may be 0.
+    (N, 32) uint8; N may be 0. ``threads=2`` runs the ``grid`` detector's finest
+    pyramid levels and its coarser ones side by side (OpenCV and most of numpy release
+    the GIL): the same features, sooner, for one image at a time on a multi-core
+    machine. Other detectors and values of ``threads`` extract in the calling thread.
     """
     config = config or OrbConfig()
     gray = to_gray(image)
     if config.detector == "grid":
-        kps = _grid_keypoints(gray, config)
-        kps, desc = _detector(config).compute(gray, kps) if kps else ((), None)
-    else:
-        kps, desc = _detector(config).detectAndCompute(gray, None)
+        split = min(FINE_LEVELS, config.n_levels)
+        if threads >= 2 and split < config.n_levels:
+            coarse = background(_grid_features, gray, config, range(split, config.n_levels))
+            parts = [_grid_features(gray, config, range(split)), coarse.result()]
+        else:
+            parts = [_grid_features(gray, config, range(config.n_levels))]
+        if not any(len(arr) for arr, _ in parts):
+            return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
+        return (np.concatenate([arr for arr, _ in parts]),
+                np.concatenate([desc for _, desc in parts]))
+    kps, desc = _detector(config).detectAndCompute(gray, None)
     if desc is None or len(kps) == 0:
         return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
-    arr = np.array(
-        [(k.pt[0], k.pt[1], k.size, k.angle, k.octave, k.response) for k in kps], dtype=np.float32
-    )
+    return _keypoint_array(kps), np.ascontiguousarray(desc, dtype=np.uint8)
+
+
+def _keypoint_array(kps: Any) -> np.ndarray:
+    """(N, 6) float32 ``KEYPOINT_COLUMNS`` of cv2.KeyPoint objects."""
+    return np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.octave, k.response) for k in kps],
+                    dtype=np.float32).reshape(-1, 6)
+
+
+FINE_LEVELS = 3  # threads=2: levels 0..FINE_LEVELS-1 in the calling thread, the coarser
+# ones (and the descriptors' full pyramid, which cv2.ORB.compute builds) in a worker
+
+
+def _grid_features(gray: np.ndarray, config: OrbConfig, levels: range
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The ``grid`` keypoints (N, 6) of ``levels`` and their descriptors (N, 32)
+    (``cv2.ORB.compute``; a level's descriptors do not depend on the other levels'
+    keypoints)."""
+    kps, arr = _grid_keypoints(gray, config, levels)
+    if not kps:
+        return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
+    out, desc = _detector(config).compute(gray, kps)
+    if desc is None or len(out) == 0:
+        return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
+    if len(out) != len(arr):  # (compute drops none inside the border; if it ever does)
+        arr = _keypoint_array(out)
     return arr, np.ascontiguousarray(desc, dtype=np.uint8)
 
 
@@ -269,16 +305,20 @@ def _level_corners(inner: np.ndarray, config: OrbConfig, strong_first: bool
 STRONG_FIRST_HOLES = 0.1  # a coarser level with fewer empty cells: strong pass first
 
 
-def _grid_keypoints(gray: np.ndarray, config: OrbConfig) -> list[cv2.KeyPoint]:
-    """The ``grid`` detector's keypoints (level-0 coordinates, octave = level). Levels
-    are processed coarse to fine, each choosing its FAST strategy by how many cells of
-    the coarser level had no strong corner (the texture is alike across scales)."""
+def _grid_keypoints(gray: np.ndarray, config: OrbConfig, levels: range | None = None
+                    ) -> tuple[list[cv2.KeyPoint], np.ndarray]:
+    """The ``grid`` detector's keypoints (level-0 coordinates, octave = level) of
+    ``levels`` (default all), finest level first, as cv2.KeyPoint objects and as (N, 6)
+    ``KEYPOINT_COLUMNS``. Levels are processed coarse to fine, each choosing its FAST
+    strategy by how many cells of the coarser level had no strong corner (the texture
+    is alike across scales; the strategy changes the cost, not the corners)."""
     h0, w0 = gray.shape[:2]
     border = max(config.edge_threshold, config.patch_size // 2 + 1)
     shares = level_shares(config)
     out: list[cv2.KeyPoint] = []
+    rows: list[np.ndarray] = []
     holes = 1.0
-    for lev in reversed(range(config.n_levels)):
+    for lev in reversed(range(config.n_levels) if levels is None else levels):
         scale = config.scale_factor ** lev
         level = gray
         if lev > 0:
@@ -300,10 +340,13 @@ def _grid_keypoints(gray: np.ndarray, config: OrbConfig) -> list[cv2.KeyPoint]:
         pick = _spread(pts, score, int(shares[lev]), w, h)
         pts, score = pts[pick], score[pick]
         angles = _ic_angles(level, pts, config.patch_size // 2)
-        kps = cv2.KeyPoint_convert(pts * np.float32(scale), config.patch_size * scale,
-                                   0.0, lev)
+        xy = pts * np.float32(scale)
+        kps = cv2.KeyPoint_convert(xy, config.patch_size * scale, 0.0, lev)
         for k, a, r in zip(kps, angles.tolist(), score.tolist(), strict=True):
             k.angle = a
             k.response = r
         out[:0] = kps  # finest level first, as OpenCV orders them
-    return out
+        n = len(kps)
+        rows[:0] = [np.column_stack([xy, np.full(n, config.patch_size * scale), angles,
+                                     np.full(n, lev), score]).astype(np.float32)]
+    return out, (np.concatenate(rows) if rows else np.zeros((0, 6), np.float32))

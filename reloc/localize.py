@@ -16,7 +16,9 @@ inputs and outputs (timings in ``Localization.timings_ms``):
              ends the loop early.
 5. pose      relative rotation to the best view from a homography and from the essential
              matrix (each on the best view's ratio-tested matches, each with its own
-             RANSAC); distance to the scene.
+             RANSAC); distance to the scene. With ``threads >= 2`` the two-view geometry
+             of the first candidate (nearly always the best view) is computed in a
+             worker thread during its verification, and used if it is the best view.
 
 "No match" is an answer with a ``reason``: too few features, too few matches,
 too few inliers, or (when ``min_match_ratio`` is set) the seed paper's rule that
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,6 +58,7 @@ from reloc.localmap import LocalMapResult, QueryFeatures
 from reloc.mapdb import MapData
 from reloc.matching import Candidate, RetrievalMode, Retriever
 from reloc.metrics import STAGES
+from reloc.workers import background
 
 logger = logging.getLogger(__name__)
 
@@ -87,6 +91,8 @@ class LocalizeConfig:
     local_map: bool = True  # verify against the mapped views near the pose (else one view)
     local_map_frames: int = 6  # mapped views projected into the query
     search_radii_px: tuple[float, ...] = (10.0, 3.0)  # projection search windows, in turn
+    threads: int = 2  # 2: ORB's pyramid levels, and the best view's two-view geometry, in
+    # two threads (same results)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.ratio <= 1.0:
@@ -102,6 +108,8 @@ class LocalizeConfig:
         if self.local_map_frames < 1 or not self.search_radii_px or \
                 min(self.search_radii_px) <= 0:
             raise ValueError("local_map_frames >= 1 and positive search radii are required")
+        if self.threads < 1:
+            raise ValueError("threads must be >= 1")
         RetrievalMode(self.retrieval)
 
 
@@ -269,7 +277,8 @@ class Localizer:
         if not cands:
             return self._answer(query, watch, STATUS_NO_MATCH,
                                 "too few matches (no map frame shares a feature)", **base)
-        verified, reason = self.verify_candidates(feats, cands, watch)
+        two_view: dict[int, Future] = {}
+        verified, reason = self.verify_candidates(feats, cands, watch, two_view)
         base["n_verified"] = len(verified)
         if not verified or verified[-1].result.n_inliers < cfg.min_inliers:
             if verified:  # the one with most inliers is last
@@ -284,7 +293,8 @@ class Localizer:
         best = verified[-1]
         t_world_cam = cam_from_world_to_tum(best.result.R_cam_world, best.result.t_cam_world)
         watch.lap("verify")
-        hom, ess = self.relative_pose(feats, best.cand)
+        ahead = two_view.get(best.cand.frame)
+        hom, ess = ahead.result() if ahead is not None else self.relative_pose(feats, best.cand)
         inlier_pairs = best.result.inlier_pairs
         distance, source, centre = self.distance(query, feats, inlier_pairs, t_world_cam)
         watch.lap("pose")
@@ -306,7 +316,8 @@ class Localizer:
 
     def extract(self, image: np.ndarray) -> QueryFeatures:
         """ORB keypoints and descriptors with the map's settings, undistorted."""
-        keypoints, desc = extract(image, self.data.orb_config)
+        keypoints, desc = extract(image, self.data.orb_config,
+                                  threads=self.config.threads)
         undist = (self.camera.undistort_points(keypoints[:, :2]) if len(keypoints)
                   else np.zeros((0, 2)))
         return QueryFeatures(keypoints, undist, desc)
@@ -325,17 +336,21 @@ class Localizer:
                                     max_distance=cfg.max_distance, mutual=cfg.mutual)
 
     def verify_candidates(self, feats: QueryFeatures, cands: list[Candidate],
-                          watch: _Stopwatch) -> tuple[list[_Verified], str | None]:
+                          watch: _Stopwatch, two_view: dict[int, Future] | None = None
+                          ) -> tuple[list[_Verified], str | None]:
         """Match and verify the candidates in vote order (see the module docstring).
         Returns the verified ones, the one with most inliers last, and, when none could
-        be verified, why."""
+        be verified, why. With ``threads >= 2``, the first candidate's ``relative_pose``
+        starts in a worker thread; its future is put into ``two_view`` by frame."""
         cfg = self.config
         out: list[_Verified] = []
         most_matches = 0
         reason = None
-        for cand in cands:
+        for i, cand in enumerate(cands):
             m = self.match(feats, cand)
             watch.lap("match")
+            if i == 0 and two_view is not None and cfg.threads >= 2 and m.n_matches:
+                two_view[m.frame] = background(self.relative_pose, feats, m)
             if cfg.min_match_ratio > 0 and m.n_matches / len(feats) < cfg.min_match_ratio:
                 reason = (f"match ratio {m.n_matches / len(feats):.2f} below "
                           f"{cfg.min_match_ratio:.2f}")

@@ -74,3 +74,19 @@ def test_configs_of_old_maps_keep_opencvs_detector():
         OrbConfig(detector="sift")
     with pytest.raises(ValueError):
         OrbConfig(min_fast_threshold=30)
+
+
+def test_two_threads_extract_the_same_features(images):
+    """threads=2 (fine and coarse pyramid levels side by side) changes nothing, and the
+    keypoint array built from the detector's own arrays equals OpenCV's KeyPoint list."""
+    import reloc.features as F
+
+    cfg = OrbConfig()
+    for img in images:
+        k1, d1 = extract(img, cfg, threads=1)
+        k2, d2 = extract(img, cfg, threads=2)
+        assert len(k1) == 1000
+        assert np.array_equal(k1, k2) and np.array_equal(d1, d2)
+        kps, _ = F._grid_keypoints(img, cfg)
+        out, desc = cfg.create().compute(img, kps)
+        assert np.array_equal(F._keypoint_array(out), k1) and np.array_equal(desc, d1)

@@ -115,3 +115,25 @@ def test_single_image_exit_code_and_human_output(fr1_map, fr1_dir, tmp_path):
     assert "status       localized" in res.output and "t_world_cam" in res.output
     pic = cv2.imread(str(draw))
     assert pic.shape == (480, 1280, 3)
+
+
+def test_two_threads_give_the_same_answers(fr1_map, fr1_dir):
+    """threads=2 (ORB levels and the first candidate's two-view geometry in a worker
+    thread) answers exactly as one thread does."""
+    from reloc.images import read_gray
+    from reloc.localize import LocalizeConfig, QueryInput, load_localizer
+    from reloc.tum import load_sequence
+
+    one = load_localizer(fr1_map, LocalizeConfig(threads=1))
+    two = load_localizer(fr1_map, LocalizeConfig(threads=2))
+    seq = load_sequence(fr1_dir)
+    frames = [seq.frames[int(i)] for i in one.data.heldout.index[::9]]
+    n_localized = 0
+    for f in frames:
+        img = read_gray(fr1_dir / f.rgb)
+        a = one.localize(QueryInput(img)).to_dict()
+        b = two.localize(QueryInput(img)).to_dict()
+        a.pop("timings_ms"), b.pop("timings_ms")
+        assert a == b
+        n_localized += a["status"] == "localized"
+    assert n_localized >= len(frames) - 1
