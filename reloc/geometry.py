@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from reloc import kernels
+
 # ----------------------------------------------------------------------- rotations
 # (no scipy here: the build workers import this module, and scipy costs them ~0.3 s)
 
@@ -318,8 +320,8 @@ def refine_pose(
     """
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
     uv = np.asarray(points_px, np.float64).reshape(-1, 2)
-    sig = np.broadcast_to(np.asarray(sigma_px, np.float64), (len(X),))
-    wts = np.broadcast_to(np.asarray(weights, np.float64), (len(X),))
+    sig = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma_px, np.float64), (len(X),)))
+    wts = np.ascontiguousarray(np.broadcast_to(np.asarray(weights, np.float64), (len(X),)))
     R = np.asarray(R_cam_world, np.float64).copy()
     t = np.asarray(t_cam_world, np.float64).reshape(3).copy()
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -363,13 +365,16 @@ def refine_pose(
             use = inl & np.isfinite(r).all(axis=1)
             if use.sum() < 4:
                 break
-            Xu, ru, su = Xc[use], r[use], sig[use]
-            J = jacobian(Xu, su)
-            e = np.linalg.norm(ru, axis=1)
-            w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[use]
-            wr = np.repeat(w, 2)
-            H = J.T @ (J * wr[:, None])
-            g = J.T @ (wr * ru.reshape(-1))
+            if kernels.enabled():
+                H, g = kernels.normal_equations(Xc[use], uv[use], sig[use], wts[use], K, delta)
+            else:
+                Xu, ru, su = Xc[use], r[use], sig[use]
+                J = jacobian(Xu, su)
+                e = np.linalg.norm(ru, axis=1)
+                w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[use]
+                wr = np.repeat(w, 2)
+                H = J.T @ (J * wr[:, None])
+                g = J.T @ (wr * ru.reshape(-1))
             try:
                 step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
             except np.linalg.LinAlgError:

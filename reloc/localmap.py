@@ -24,10 +24,12 @@ A PnP pose from one candidate view is checked against the mapped views near it:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
+from reloc import kernels
 from reloc.geometry import cam_from_world, refine_pose, reprojection_errors_px
 from reloc.mapdb import MapData
 from reloc.matching import hamming_distances
@@ -56,6 +58,11 @@ class QueryFeatures:
     @property
     def angle_deg(self) -> np.ndarray:
         return self.keypoints[:, 3].astype(np.float64)
+
+    @functools.cached_property
+    def band_table(self) -> _BandTable:
+        """The undistorted keypoints sorted for disc look-ups (built once per query)."""
+        return _BandTable(self.undist)
 
 
 @dataclass
@@ -116,12 +123,11 @@ def _frame_rows(data: MapData, frames: np.ndarray) -> tuple[np.ndarray, np.ndarr
 class ProjectionSearch:
     """Search by projection over the 3D points of ``frames`` (see the module docstring).
 
-    The map side (points, their mapped views, levels, descriptors) is gathered once.
-    ``search`` with a pose finds the candidate pairs (map point, query keypoint) within
-    the window, at a compatible level, with their Hamming distances; it keeps them, so
-    that a later ``search`` with a window no wider than that one's (under a refined pose,
-    which moves the projections by far less than the window) re-selects among them
-    instead of searching the image again.
+    The map side (points, their mapped views, levels, descriptors) and the query's band
+    table (``_BandTable``) are gathered once; ``search`` then projects them under a pose
+    and keeps, per projected point, the nearest and second nearest query keypoint within
+    the window (compiled by ``reloc.kernels`` when numba is installed, else numpy; the
+    same answers).
     """
 
     def __init__(self, query: QueryFeatures, data: MapData, frames: np.ndarray,
@@ -140,9 +146,8 @@ class ProjectionSearch:
         self.level_m = kp[:, 4].astype(np.float64)
         self.angle_m = kp[:, 3].astype(np.float64)
         self.log_depth_m = np.log(np.asarray(feats.depth_m[self.rows], np.float64))
-        self._descriptors = feats.descriptors
-        self._pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._pairs_radius = 0.0
+        self.descriptors = np.ascontiguousarray(feats.descriptors[self.rows])
+        self.table = query.band_table
 
     def project(self, R_cam_world: np.ndarray, t_cam_world: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -174,39 +179,51 @@ class ProjectionSearch:
         if len(query) == 0 or len(self.rows) == 0:
             return np.zeros((0, 3), np.int64)
         ok, uv, pred = self.project(R_cam_world, t_cam_world)
+        vis = np.flatnonzero(ok)
+        uv, pred = uv[vis], pred[vis]
         radius = radius_px * self.scale_factor ** pred
         q_oct = query.octave
-        if self._pairs is not None and radius_px <= self._pairs_radius:
-            p_idx, q_idx, d = self._pairs
-            diff = uv[p_idx] - query.undist[q_idx]
-            keep = (ok[p_idx] & (np.abs(q_oct[q_idx] - pred[p_idx]) <= 1)
-                    & (np.einsum("ij,ij->i", diff, diff) <= radius[p_idx] ** 2))
-            p_idx, q_idx, d = p_idx[keep], q_idx[keep], d[keep]
+        if kernels.enabled():
+            t = self.table
+            best_j, best_d, second_j, second_d = kernels.best_two(
+                np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]), radius, pred,
+                self.descriptors[vis].view(np.uint64),
+                t.order, t.left, t.x0, t.y0, BAND_PX, t.x, t.y, q_oct,
+                np.ascontiguousarray(query.descriptors).view(np.uint64))
         else:
-            vis = np.flatnonzero(ok)
-            p_idx, q_idx = _pairs_within(uv[vis], radius[vis], query.undist)
-            p_idx = vis[p_idx]
-            keep = np.abs(q_oct[q_idx] - pred[p_idx]) <= 1
-            p_idx, q_idx = p_idx[keep], q_idx[keep]
-            d = hamming_distances(self._descriptors[self.rows[p_idx]],
-                                  query.descriptors[q_idx])
-            self._pairs, self._pairs_radius = (p_idx, q_idx, d), float(radius_px)
+            best_j, best_d, second_j, second_d = self._best_two(uv, radius, pred, vis)
+        has_second = second_j >= 0
+        same_level = has_second & (q_oct[second_j] == q_oct[best_j])
+        good = ((best_j >= 0) & (best_d <= max_distance)
+                & ~(same_level & (best_d >= ratio * second_d)))
+        p = np.flatnonzero(good)
+        rot_ok = _rotation_consistent(query.angle_deg[best_j[p]], self.angle_m[vis[p]])
+        p = p[rot_ok]
+        return np.stack([best_j[p], self.rows[vis[p]], best_d[p]], axis=1).astype(np.int64)
+
+    def _best_two(self, uv: np.ndarray, radius: np.ndarray, pred: np.ndarray, vis: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """numpy twin of ``reloc.kernels.best_two`` over the visible points ``vis``."""
+        query = self.query
+        n = len(vis)
+        best_j, second_j = np.full(n, -1, np.int64), np.full(n, -1, np.int64)
+        best_d, second_d = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        p_idx, q_idx = self.table.pairs(uv, radius)
+        keep = np.abs(query.octave[q_idx] - pred[p_idx]) <= 1
+        p_idx, q_idx = p_idx[keep], q_idx[keep]
         if len(p_idx) == 0:
-            return np.zeros((0, 3), np.int64)
-        # per projected point: best and second best query keypoint (d <= 256 < 512)
+            return best_j, best_d, second_j, second_d
+        d = hamming_distances(self.descriptors[vis[p_idx]], query.descriptors[q_idx])
+        # per point: nearest first, ties in band order (the order of ``pairs``; d < 512)
         order = np.argsort(p_idx * 512 + d, kind="stable")
         p_idx, q_idx, d = p_idx[order], q_idx[order], d[order]
         starts = np.flatnonzero(np.concatenate([[True], p_idx[1:] != p_idx[:-1]]))
         has_second = np.diff(np.append(starts, len(p_idx))) > 1
-        second = np.where(has_second, starts + 1, starts)
-        best = starts
-        same_level = q_oct[q_idx[second]] == q_oct[q_idx[best]]
-        good = (d[best] <= max_distance) & ~(has_second & same_level
-                                             & (d[best] >= ratio * d[second]))
-        best = best[good]
-        rot_ok = _rotation_consistent(query.angle_deg[q_idx[best]], self.angle_m[p_idx[best]])
-        best = best[rot_ok]
-        return np.stack([q_idx[best], self.rows[p_idx[best]], d[best]], axis=1).astype(np.int64)
+        pts = p_idx[starts]
+        best_j[pts], best_d[pts] = q_idx[starts], d[starts]
+        sec = starts[has_second] + 1
+        second_j[pts[has_second]], second_d[pts[has_second]] = q_idx[sec], d[sec]
+        return best_j, best_d, second_j, second_d
 
 
 def search_by_projection(
@@ -220,45 +237,61 @@ def search_by_projection(
         R_cam_world, t_cam_world, radius_px=radius_px, max_distance=max_distance, ratio=ratio)
 
 
-BAND_PX = 8  # _pairs_within: height of the bands the targets are sorted into
+BAND_PX = 8  # _BandTable: height of the bands the targets are sorted into
+
+
+class _BandTable:
+    """Targets (N, 2) pixels sorted into horizontal bands of ``BAND_PX`` and by x within
+    a band, with a table ``left`` (bands, width): per band b and integer column c, the
+    number of targets (in ``order``) before band b plus those of band b left of c. A
+    disc then finds the targets of every band it touches by two look-ups (a superset,
+    cut to the disc by the caller)."""
+
+    def __init__(self, targets: np.ndarray):
+        self.x = np.ascontiguousarray(targets[:, 0], np.float64).reshape(-1)
+        self.y = np.ascontiguousarray(targets[:, 1], np.float64).reshape(-1)
+        if len(self.x) == 0:
+            self.x0 = self.y0 = 0
+            self.order, self.left = _EMPTY, np.zeros((1, 1), np.int64)
+            return
+        self.x0 = int(np.floor(min(self.x.min(), 0.0)))  # columns: x - x0 in [0, width)
+        width = int(np.floor(self.x.max())) - self.x0 + 2
+        self.y0 = int(np.floor(self.y.min() / BAND_PX))
+        band = np.floor(self.y / BAND_PX).astype(np.int64) - self.y0
+        col = np.floor(self.x).astype(np.int64) - self.x0
+        self.order = np.lexsort((self.x, band))
+        counts = np.zeros((int(band.max()) + 1, width), np.int64)
+        np.add.at(counts, (band, col + 1), 1)
+        self.left = np.cumsum(counts.ravel()).reshape(counts.shape)
+
+    def pairs(self, points: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """All (i, j) with |points[i] - target j| <= radius[i], sorted by i and, for
+        one i, in band order."""
+        if len(points) == 0 or len(self.x) == 0:
+            return _EMPTY, _EMPTY
+        n_bands, width = self.left.shape
+        r = radius.astype(np.float64)
+        px, py = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
+        b0 = np.maximum(np.floor((py - r) / BAND_PX).astype(np.int64) - self.y0, 0)
+        b1 = np.minimum(np.floor((py + r) / BAND_PX).astype(np.int64) - self.y0, n_bands - 1)
+        n_b = np.maximum(b1 - b0 + 1, 0)
+        pi = np.repeat(np.arange(len(points)), n_b)
+        bands = np.arange(len(pi)) + np.repeat(b0 - (np.cumsum(n_b) - n_b), n_b)
+        c_lo = np.clip(np.floor(px[pi] - r[pi]).astype(np.int64) - self.x0, 0, width - 1)
+        c_hi = np.clip(np.floor(px[pi] + r[pi]).astype(np.int64) - self.x0 + 1, 0, width - 1)
+        lo, hi = self.left[bands, c_lo], self.left[bands, c_hi]
+        count = np.maximum(hi - lo, 0)
+        i = np.repeat(pi, count)
+        j = self.order[np.arange(int(count.sum()))
+                       + np.repeat(lo - (np.cumsum(count) - count), count)]
+        ok = (px[i] - self.x[j]) ** 2 + (py[i] - self.y[j]) ** 2 <= r[i] ** 2
+        return i[ok], j[ok]
 
 
 def _pairs_within(points: np.ndarray, radius: np.ndarray, targets: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """All (i, j) with |points[i] - targets[j]| <= radius[i] (pixels), as two index arrays
-    sorted by i. The targets are sorted into horizontal bands of ``BAND_PX`` and by x
-    within a band; a table counts, per band and integer x, the targets left of x, so
-    each point finds the targets of every band its disc touches by two look-ups
-    (a superset, cut to the disc at the end)."""
-    if len(points) == 0 or len(targets) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    tx, ty = targets[:, 0].astype(np.float64), targets[:, 1].astype(np.float64)
-    x0 = int(np.floor(min(tx.min(), 0.0)))  # table columns: x - x0 in [0, width]
-    width = int(np.floor(tx.max())) - x0 + 2
-    y0 = int(np.floor(ty.min() / BAND_PX))
-    band = np.floor(ty / BAND_PX).astype(np.int64) - y0
-    n_bands = int(band.max()) + 1
-    col = np.floor(tx).astype(np.int64) - x0  # in [0, width - 2]
-    order = np.lexsort((tx, band))
-    # left[b, c]: targets (in ``order``) before band b, plus those of band b with col < c
-    counts = np.zeros((n_bands, width), np.int64)
-    np.add.at(counts, (band, col + 1), 1)
-    left = np.cumsum(counts.ravel()).reshape(n_bands, width)
-    r = radius.astype(np.float64)
-    px, py = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
-    b0 = np.maximum(np.floor((py - r) / BAND_PX).astype(np.int64) - y0, 0)
-    b1 = np.minimum(np.floor((py + r) / BAND_PX).astype(np.int64) - y0, n_bands - 1)
-    n_b = np.maximum(b1 - b0 + 1, 0)
-    pi = np.repeat(np.arange(len(points)), n_b)
-    bands = np.arange(len(pi)) + np.repeat(b0 - (np.cumsum(n_b) - n_b), n_b)
-    c_lo = np.clip(np.floor(px[pi] - r[pi]).astype(np.int64) - x0, 0, width - 1)
-    c_hi = np.clip(np.floor(px[pi] + r[pi]).astype(np.int64) - x0 + 1, 0, width - 1)
-    lo, hi = left[bands, c_lo], left[bands, c_hi]
-    count = np.maximum(hi - lo, 0)
-    i = np.repeat(pi, count)
-    j = order[np.arange(int(count.sum())) + np.repeat(lo - (np.cumsum(count) - count), count)]
-    ok = (px[i] - tx[j]) ** 2 + (py[i] - ty[j]) ** 2 <= r[i] ** 2
-    return i[ok], j[ok]
+    """All (i, j) with |points[i] - targets[j]| <= radius[i] (pixels), sorted by i."""
+    return _BandTable(np.asarray(targets, np.float64).reshape(-1, 2)).pairs(points, radius)
 
 
 def _rotation_consistent(angle_q_deg: np.ndarray, angle_m_deg: np.ndarray) -> np.ndarray:

@@ -267,3 +267,33 @@ def test_refine_pose_scales_residuals_by_sigma():
     sigma[0] = 4.0
     res = refine_pose(X, uv, K, np.eye(3), np.zeros(3), sigma_px=sigma, chi2=9.0)
     assert res.inliers[0] and not res.inliers[1] and res.inliers[2:].all()
+
+
+def test_refine_pose_compiled_equals_numpy(monkeypatch):
+    """The numba normal equations and the numpy ones refine to the same pose (to
+    rounding) with the same inliers, with weights, sigmas and outliers."""
+    from reloc import kernels
+    from reloc.geometry import refine_pose
+
+    assert kernels.enabled(), "numba is part of the test extra"
+    rng = np.random.default_rng(5)
+    R0 = Rotation.from_rotvec([0.05, -0.1, 0.02]).as_matrix()
+    t0 = np.array([0.1, -0.05, 0.2])
+    X = rng.uniform([-1, -1, 1], [1, 1, 3], (400, 3))
+    Xc = X @ R0.T + t0
+    uv = np.stack([K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2],
+                   K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]], axis=1)
+    uv += rng.normal(0, 0.7, uv.shape)
+    uv[:40] += rng.uniform(10, 40, (40, 2))
+    sigma, weights = 1.2 ** rng.integers(0, 8, 400), rng.uniform(0.3, 1.0, 400)
+    R1 = Rotation.from_rotvec([0.02, 0.03, -0.01]).as_matrix() @ R0
+    t1 = t0 + np.array([0.03, 0.02, -0.04])
+    out = {}
+    for mode in ("numba", "numpy"):
+        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+        out[mode] = refine_pose(X, uv, K, R1, t1, sigma_px=sigma, weights=weights, chi2=9.0)
+    a, b = out["numba"], out["numpy"]
+    assert np.array_equal(a.inliers, b.inliers) and not a.inliers[:40].any()
+    assert a.inliers[40:].mean() > 0.95
+    np.testing.assert_allclose(a.R_cam_world, b.R_cam_world, atol=1e-10)
+    np.testing.assert_allclose(a.t_cam_world, b.t_cam_world, atol=1e-10)

@@ -121,21 +121,18 @@ def test_best_reprojecting_keeps_the_closest_map_point(setup):
         assert err[sel][m[sel, 1] == chosen][0] == err[sel].min()
 
 
-def test_narrower_search_reuses_the_wide_candidates(setup):
-    """A second, narrower search under a nearby pose re-selects among the first search's
-    candidate pairs: the same matches as a fresh search at that pose while the pose
-    moved the projections by less than the difference of the windows, nearly the same
-    beyond."""
+@pytest.mark.parametrize("radius_px", [3.0, 10.0])
+def test_compiled_search_equals_numpy(setup, monkeypatch, radius_px):
+    """The numba kernel and its numpy twin find the same matches, in the same order."""
+    from reloc import kernels
+
+    assert kernels.enabled(), "numba is part of the test extra"
     loc, feats, gt = setup
     frames = localmap.local_frames(loc.data, gt, 0, max_frames=6)
-    R, t = cam_from_world(gt)
-    fresh = localmap.search_by_projection(feats, loc.data, frames, R, t, loc.camera.K,
-                                          (640, 480), radius_px=3.0)
-    fresh = {tuple(m) for m in fresh.tolist()}
-    assert len(fresh) > 500
-    for (dt_m, angle_deg), least in [((0.003, 0.2), 1.0), ((0.01, 0.5), 0.98)]:
+    out = {}
+    for mode in ("numba", "numpy"):
+        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
         search = localmap.ProjectionSearch(feats, loc.data, frames, loc.camera.K, (640, 480))
-        search.search(*cam_from_world(_perturb(gt, dt_m, angle_deg, seed=2)), radius_px=10.0)
-        reused = {tuple(m) for m in search.search(R, t, radius_px=3.0).tolist()}
-        assert len(reused & fresh) >= least * len(fresh)
-        assert len(reused - fresh) <= (1.0 - least) * len(fresh)
+        out[mode] = search.search(*cam_from_world(_perturb(gt, 0.01, 0.5)), radius_px=radius_px)
+    assert len(out["numpy"]) > 500
+    assert np.array_equal(out["numba"], out["numpy"])

@@ -1,0 +1,93 @@
+"""The numba kernels behind ``reloc.kernels`` (imported only when numba is installed)."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_jit = numba.njit(cache=True, nogil=True)
+
+_M1 = np.uint64(0x5555555555555555)
+_M2 = np.uint64(0x3333333333333333)
+_M4 = np.uint64(0x0F0F0F0F0F0F0F0F)
+_H01 = np.uint64(0x0101010101010101)
+_S1, _S2, _S4, _S56 = np.uint64(1), np.uint64(2), np.uint64(4), np.uint64(56)
+
+
+@_jit
+def popcount64(x):  # pragma: no cover - compiled
+    x = x - ((x >> _S1) & _M1)
+    x = (x & _M2) + ((x >> _S2) & _M2)
+    x = (x + (x >> _S4)) & _M4
+    return (x * _H01) >> _S56
+
+
+@_jit
+def best_two(px, py, r, pred, m_desc, order, left, x0, y0, band_px, tx, ty, t_oct,
+             t_desc):  # pragma: no cover - compiled
+    n = px.shape[0]
+    n_bands, width = left.shape
+    best_j = np.full(n, -1, np.int64)
+    best_d = np.zeros(n, np.int64)
+    second_j = np.full(n, -1, np.int64)
+    second_d = np.zeros(n, np.int64)
+    for p in range(n):
+        rr = r[p] * r[p]
+        b0 = max(int(np.floor((py[p] - r[p]) / band_px)) - y0, 0)
+        b1 = min(int(np.floor((py[p] + r[p]) / band_px)) - y0, n_bands - 1)
+        c_lo = min(max(int(np.floor(px[p] - r[p])) - x0, 0), width - 1)
+        c_hi = min(max(int(np.floor(px[p] + r[p])) - x0 + 1, 0), width - 1)
+        bj, bd, sj, sd = -1, 1 << 30, -1, 1 << 30
+        for b in range(b0, b1 + 1):
+            for s in range(left[b, c_lo], left[b, c_hi]):
+                j = order[s]
+                dx = px[p] - tx[j]
+                dy = py[p] - ty[j]
+                if dx * dx + dy * dy > rr or abs(t_oct[j] - pred[p]) > 1:
+                    continue
+                d = 0
+                for w in range(t_desc.shape[1]):
+                    d += int(popcount64(m_desc[p, w] ^ t_desc[j, w]))
+                if d < bd:
+                    sj, sd = bj, bd
+                    bj, bd = j, d
+                elif d < sd:
+                    sj, sd = j, d
+        best_j[p], best_d[p], second_j[p], second_d[p] = bj, bd, sj, sd
+    return best_j, best_d, second_j, second_d
+
+
+@_jit
+def normal_equations(Xc, uv, sig, w_pt, fx, fy, cx, cy, delta):  # pragma: no cover
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    J = np.zeros((2, 6))
+    for i in range(Xc.shape[0]):
+        x, y, z = Xc[i, 0], Xc[i, 1], Xc[i, 2]
+        iz = 1.0 / z
+        xz, yz = x * iz, y * iz
+        s = sig[i]
+        ru = (fx * xz + cx - uv[i, 0]) / s
+        rv = (fy * yz + cy - uv[i, 1]) / s
+        e = np.sqrt(ru * ru + rv * rv)
+        w = (1.0 if e <= delta else delta / max(e, 1e-12)) * w_pt[i]
+        J[0, 0] = -fx * xz * yz / s
+        J[0, 1] = fx * (1.0 + xz * xz) / s
+        J[0, 2] = -fx * yz / s
+        J[0, 3] = fx * iz / s
+        J[0, 4] = 0.0
+        J[0, 5] = -fx * xz * iz / s
+        J[1, 0] = -fy * (1.0 + yz * yz) / s
+        J[1, 1] = fy * xz * yz / s
+        J[1, 2] = fy * xz / s
+        J[1, 3] = 0.0
+        J[1, 4] = fy * iz / s
+        J[1, 5] = -fy * yz * iz / s
+        for a in range(6):
+            g[a] += w * (J[0, a] * ru + J[1, a] * rv)
+            for b in range(a, 6):
+                H[a, b] += w * (J[0, a] * J[0, b] + J[1, a] * J[1, b])
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return H, g

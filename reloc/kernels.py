@@ -1,0 +1,61 @@
+"""Compiled inner loops of the verification, when numba is installed (``reloc[fast]``).
+
+Each kernel has a numpy twin in the module that uses it and gives the same answers
+(tested against it): the search by projection exactly, the normal equations of the
+pose refinement to rounding. ``enabled()`` says whether the kernels are used: numba
+importable and ``$RELOC_KERNELS`` not ``numpy``. They are compiled on first use and
+cached on disk by numba (``cache=True``), and release the GIL.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import numpy as np
+
+KERNELS_ENV = "RELOC_KERNELS"  # "numpy": never use the compiled kernels
+
+
+@functools.cache
+def _numba() -> Any:
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba
+
+
+def enabled() -> bool:
+    """Whether the compiled kernels are used (numba installed, not disabled)."""
+    return os.environ.get(KERNELS_ENV, "").lower() != "numpy" and _numba() is not None
+
+
+@functools.cache
+def _compiled() -> Any:
+    from reloc import _numba_kernels  # compiles (or loads from numba's cache) on first call
+
+    return _numba_kernels
+
+
+def best_two(px: np.ndarray, py: np.ndarray, r: np.ndarray, pred: np.ndarray,
+             m_desc: np.ndarray, order: np.ndarray, left: np.ndarray, x0: int, y0: int,
+             band_px: float, tx: np.ndarray, ty: np.ndarray, t_oct: np.ndarray,
+             t_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per point (px, py) with radius r and predicted level pred, and descriptor m_desc
+    (8-byte words): the nearest and second nearest target by Hamming distance among
+    those within r at a level within 1 of pred (ties: first in band order), as
+    (best_j, best_d, second_j, second_d), j = -1 where there is none. The targets come
+    as the band table of ``reloc.localmap._BandTable`` (order, left, x0, y0)."""
+    return _compiled().best_two(px, py, r, pred, m_desc, order, left, int(x0), int(y0),
+                                   float(band_px), tx, ty, t_oct, t_desc)
+
+
+def normal_equations(Xc: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,
+                     K: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton normal equations (H (6, 6), g (6,)) of the Huber-weighted,
+    sigma-scaled reprojection residuals at camera-frame points Xc (N, 3) (z > 0),
+    for the left perturbation (rotation vector, then translation)."""
+    return _compiled().normal_equations(Xc, uv, sig, w_pt, float(K[0, 0]), float(K[1, 1]),
+                                           float(K[0, 2]), float(K[1, 2]), float(delta))
