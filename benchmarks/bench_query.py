@@ -15,6 +15,8 @@ Map load time (``read_map`` + index deserialization) is measured too.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import time
 from pathlib import Path
 
@@ -56,9 +58,31 @@ def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
     return map_path
 
 
-def run_queries(localizer, data, rows, warmup: int = 1,
-                wrong_place_m: float = float("inf")) -> dict:
-    """Localize the held-out frames ``rows`` end to end after ``warmup`` untimed queries.
+STAGES = ("extract", "retrieve", "match", "verify", "pose")
+
+
+@contextlib.contextmanager
+def kernels_mode(mode: str | None):
+    """``$RELOC_KERNELS`` set to ``mode`` (None: as it was) while inside."""
+    from reloc.kernels import KERNELS_ENV
+
+    old = os.environ.get(KERNELS_ENV)
+    if mode is not None:
+        os.environ[KERNELS_ENV] = mode
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(KERNELS_ENV, None)
+        else:
+            os.environ[KERNELS_ENV] = old
+
+
+def run_queries(variants: dict, data, rows, warmup: int = 1,
+                wrong_place_m: float = float("inf")) -> dict[str, dict]:
+    """Localize the held-out frames ``rows`` end to end with each variant, name ->
+    (localizer, kernels mode or None), after ``warmup`` untimed queries each. The
+    variants take turns query by query, so that the machine's load drifts alike for all.
 
     A pose more than ``wrong_place_m`` from the ground truth counts as ``wrong_place``
     (localized, but elsewhere) and stays out of the error medians.
@@ -68,33 +92,39 @@ def run_queries(localizer, data, rows, warmup: int = 1,
 
     rows = list(rows)
     images = [read_gray(Path(data.sequence_dir) / data.heldout.rgb[i]) for i in rows]
-    for img in images[:warmup]:
-        localizer.localize(QueryInput(img))
-    total, stages, te, re = [], {k: [] for k in ("extract", "retrieve", "match", "verify",
-                                                 "pose")}, [], []
-    n_loc = wrong = 0
+    acc = {name: {"total": [], "stages": {k: [] for k in STAGES}, "te": [], "re": [],
+                  "n_loc": 0, "wrong": 0} for name in variants}
+    for localizer, mode in variants.values():
+        with kernels_mode(mode):
+            for img in images[:warmup]:
+                localizer.localize(QueryInput(img))
     for i, img in zip(rows, images, strict=True):
         gt = data.heldout.t_world_cam[i]
-        t = time.perf_counter()
-        r = localizer.localize(QueryInput(img, gt_t_world_cam=gt))
-        total.append((time.perf_counter() - t) * 1e3)
-        for k in stages:
-            stages[k].append(r.timings_ms[k])
-        if r.localized:
-            n_loc += 1
-            if r.gt["trans_err_m"] > wrong_place_m:
-                wrong += 1
-            else:
-                te.append(r.gt["trans_err_m"])
-                re.append(r.gt["rot_err_deg"])
-    return {"n": len(images), "localized": n_loc, "wrong_place": wrong,
-            "median_ms": median(total), "p95_ms": percentile(total, 95),
-            "stage_median_ms": {k: median(v) for k, v in stages.items()},
-            "median_trans_err_m": median(te), "median_rot_err_deg": median(re)}
+        for name, (localizer, mode) in variants.items():
+            a = acc[name]
+            with kernels_mode(mode):
+                t = time.perf_counter()
+                r = localizer.localize(QueryInput(img, gt_t_world_cam=gt))
+                a["total"].append((time.perf_counter() - t) * 1e3)
+            for k in STAGES:
+                a["stages"][k].append(r.timings_ms[k])
+            if r.localized:
+                a["n_loc"] += 1
+                if r.gt["trans_err_m"] > wrong_place_m:
+                    a["wrong"] += 1
+                else:
+                    a["te"].append(r.gt["trans_err_m"])
+                    a["re"].append(r.gt["rot_err_deg"])
+    return {name: {"n": len(images), "localized": a["n_loc"], "wrong_place": a["wrong"],
+                   "median_ms": median(a["total"]), "p95_ms": percentile(a["total"], 95),
+                   "stage_median_ms": {k: median(v) for k, v in a["stages"].items()},
+                   "median_trans_err_m": median(a["te"]), "median_rot_err_deg": median(a["re"])}
+            for name, a in acc.items()}
 
 
 def main(argv: list[str] | None = None) -> None:
     configure_process()  # before anything imports faiss
+    from reloc import kernels
     from reloc.localize import LocalizeConfig, Localizer
     from reloc.mapdb import read_map
 
@@ -113,29 +143,39 @@ def main(argv: list[str] | None = None) -> None:
         data = read_map(map_path)
         fast = Localizer(data, LocalizeConfig(retrieval="index"))
         loads.append(time.perf_counter() - t)
+    plain = Localizer(data, LocalizeConfig(retrieval="index", threads=1))
     exact = Localizer(data, LocalizeConfig(retrieval="exact"))
     n_q = len(data.heldout)
-    res_fast = run_queries(fast, data, range(n_q))
-    res_exact = run_queries(exact, data, range(min(args.exact_queries, n_q)))
-    res_fast_same = run_queries(fast, data, range(min(args.exact_queries, n_q)))
+    default_name = "index" + ("" if kernels.enabled() else " (numba missing)")
+    variants = {default_name: (fast, None), "index, numpy, 1 thread": (plain, "numpy")}
+    res = run_queries(variants, data, range(n_q))
+    res_fast = res[default_name]
+    few = range(min(args.exact_queries, n_q))
+    res_few = run_queries({"exact": (exact, None), "index": (fast, None)}, data, few)
+    res_exact, res_fast_same = res_few["exact"], res_few["index"]
     ratio = res_exact["median_ms"] / res_fast_same["median_ms"]
-    rows = [
-        {"retrieval": "exact", **{k: v for k, v in res_exact.items() if k != "stage_median_ms"}},
-        {"retrieval": f"index ({data.index_kind})",
-         **{k: v for k, v in res_fast.items() if k != "stage_median_ms"}},
-    ]
+    plain_ratio = res["index, numpy, 1 thread"]["median_ms"] / res_fast["median_ms"]
+    rows = [{"retrieval": "exact", **{k: v for k, v in res_exact.items()
+                                      if k != "stage_median_ms"}}]
+    rows += [{"retrieval": f"{name} ({data.index_kind})",
+              **{k: v for k, v in r.items() if k != "stage_median_ms"}} for name, r in res.items()]
     print(f"map: {data.n_frames} frames, {len(data.features)} features, "
           f"{map_path.stat().st_size / 2**20:.0f} MiB; load + index: median "
           f"{median(loads):.2f} s")
     print_table(rows, ["retrieval", "n", "localized", "median_ms", "p95_ms",
                        "median_trans_err_m", "median_rot_err_deg"])
-    print("stage medians (ms), index: " + ", ".join(
-        f"{k} {v:.1f}" for k, v in res_fast["stage_median_ms"].items()))
+    for name, r in res.items():
+        print(f"stage medians (ms), {name}: " + ", ".join(
+            f"{k} {v:.1f}" for k, v in r["stage_median_ms"].items()))
     print(f"speed-up of index over exact on the same {res_exact['n']} queries: {ratio:.0f}x")
+    print(f"speed-up of the default (compiled kernels, 2 threads) over numpy on 1 thread: "
+          f"{plain_ratio:.2f}x")
     write_json(args.out, {"benchmark": "query", "map_frames": data.n_frames,
                           "map_features": len(data.features), "index_kind": data.index_kind,
-                          "load_s": loads, "exact": res_exact, "index": res_fast,
-                          "index_same_queries": res_fast_same, "speedup": ratio})
+                          "kernels": kernels.enabled(), "load_s": loads, "exact": res_exact,
+                          "index": res_fast, "index_numpy_1_thread": res["index, numpy, 1 thread"],
+                          "index_same_queries": res_fast_same, "speedup": ratio,
+                          "speedup_over_numpy_1_thread": plain_ratio})
 
 
 if __name__ == "__main__":
