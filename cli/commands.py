@@ -81,9 +81,17 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
 
 
 @cli.command("build-map")
-@click.argument("sequence_dir", type=click.Path(path_type=Path))
-@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
-              help="Map file to write (HDF5).")
+@click.argument("sequence_dirs", metavar="SEQUENCE_DIR...", nargs=-1, required=True,
+                type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Map file to write (HDF5) [default with --append-to: that map].")
+@click.option("--poses", "poses_files", multiple=True, type=click.Path(path_type=Path),
+              metavar="FILE", help="TUM trajectory (t tx ty tz qx qy qz qw, e.g. of a SLAM "
+              "run) to pose the frames instead of SEQUENCE_DIR/groundtruth.txt; once per "
+              "SEQUENCE_DIR, in order.")
+@click.option("--append-to", type=click.Path(path_type=Path), default=None, metavar="MAP.h5",
+              help="Add the recordings to this map (its frames are kept, not re-extracted; "
+              "same ORB settings).")
 @click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml", help=CAMERA_HELP)
 @click.option("--features", type=click.IntRange(min=1, max=100_000), default=1000,
               show_default=True, help="ORB features per frame.")
@@ -118,14 +126,25 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
               help="Worker processes for feature extraction [default: number of cores].")
 @click.option("--overwrite", is_flag=True, help="Replace an existing map.")
 @verbosity_options
-def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, fast_threshold,
-                  detector, min_fast_threshold, holdout_every, holdout_offset, range_text,
-                  stride, max_dt, index_kind, jobs, overwrite):
-    """Build a map of SEQUENCE_DIR (a TUM RGB-D sequence folder) into one HDF5 file."""
+def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, features, levels,
+                  scale_factor, fast_threshold, detector, min_fast_threshold, holdout_every,
+                  holdout_offset, range_text, stride, max_dt, index_kind, jobs, overwrite):
+    """Build a map of SEQUENCE_DIR... (TUM RGB-D sequence folders, one recording each, in
+    one world frame) into one HDF5 file."""
     from reloc.build import build_map, default_jobs, parse_range
     from reloc.features import OrbConfig
 
     ctx = click.get_current_context()
+    if output is None and append_to is None:
+        raise click.UsageError("Missing option '-o' / '--output' (or --append-to MAP).")
+    if poses_files and len(poses_files) != len(sequence_dirs):
+        raise click.BadParameter(f"given {len(poses_files)} times for {len(sequence_dirs)} "
+                                 "sequence folders (once per folder, in order)",
+                                 param_hint="'--poses'")
+    orb_given = any(ctx.get_parameter_source(n) not in (click.core.ParameterSource.DEFAULT,
+                                                        None)
+                    for n in ("features", "levels", "scale_factor", "fast_threshold",
+                              "detector", "min_fast_threshold"))
     offset_given = ctx.get_parameter_source("holdout_offset") not in (
         click.core.ParameterSource.DEFAULT, None)
     if holdout_every is None and offset_given:
@@ -149,23 +168,42 @@ def build_map_cmd(sequence_dir, output, camera, features, levels, scale_factor, 
                     min_fast_threshold=min_fast_threshold)
     with progress_bar(not _quiet(), desc="build-map") as wrap:
         report = build_map(
-            sequence_dir, output, camera=camera, orb=orb, holdout_every=holdout_every or 0,
+            list(sequence_dirs), output, camera=camera,
+            orb=orb if orb_given or append_to is None else None,
+            holdout_every=holdout_every or 0,
             holdout_offset=holdout_offset, range_s=range_s, stride=stride, max_dt_s=max_dt,
             overwrite=overwrite,
             jobs=jobs or default_jobs(), index=index_kind, progress=wrap,
+            poses=list(poses_files) if poses_files else None, append_to=append_to,
         )
     if _quiet():
         return
-    skipped = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in report.skipped.items() if v)
-    click.echo(f"map          {report.path}")
+    skipped = ", ".join(f"{v} {_SKIP_WORDS.get(k, k.replace('_', ' '))}"
+                        for k, v in report.skipped.items() if v)
+    click.echo(f"map          {report.path}"
+               + (f" ({report.n_recordings_kept} recordings kept)"
+                  if report.n_recordings_kept else ""))
     click.echo(f"frames       {report.n_mapped} mapped, {report.n_heldout} held out, "
                f"{sum(report.skipped.values())} skipped" + (f" ({skipped})" if skipped else "")
                + f" of {report.n_frames}")
+    for rec in report.recordings:
+        click.echo(f"recording    {rec['name']}: {rec['n_mapped']} mapped, {rec['n_heldout']} "
+                   f"held out; poses {_poses_text(rec['poses'])}")
     click.echo(f"features     {report.mean_features:.0f} per frame "
                f"({report.mean_features_with_depth:.0f} with depth), {report.orb}")
     click.echo(f"camera       {report.camera}; index {report.index_kind}")
     click.echo(f"size         {human_bytes(report.size_bytes)}")
     click.echo(f"time         {report.seconds:.1f} s")
+
+
+_SKIP_WORDS = {"no_pose_outside_trajectory": "without a pose: outside the trajectory",
+               "no_pose_trajectory_gap": "without a pose: in a gap between its samples"}
+
+
+def _poses_text(poses: dict) -> str:
+    if poses.get("kind") == "file":
+        return f"from {poses.get('path')} ({poses.get('n_samples')} samples)"
+    return "ground truth" + (f" ({poses['path']})" if poses.get("path") else "")
 
 
 # ------------------------------------------------------------------------------ info
@@ -199,6 +237,10 @@ def info_cmd(map_path, as_json):
     click.echo(f"camera         {cam['name']}: fx {cam['fx']} fy {cam['fy']} cx {cam['cx']} "
                f"cy {cam['cy']} dist {cam['dist']} {cam['width']}x{cam['height']}, "
                f"depth scale {cam['depth_scale']}")
+    for i, rec in enumerate(s["recordings"]):
+        click.echo(f"recording {i:<4d} {rec['name']} ({rec['sequence_dir']}): "
+                   f"{rec['n_frames']} mapped, {rec['n_heldout']} held out; camera "
+                   f"{rec['camera']['name']}; poses {_poses_text(rec['poses'])}")
     kind = s["index_kind"] or "none"
     if canonical_index_kind(kind) != kind:
         kind = f"{canonical_index_kind(kind)} (stored as {kind!r} by an earlier reloc)"

@@ -1,10 +1,13 @@
-"""Building a map from a TUM RGB-D sequence (``reloc build-map``).
+"""Building a map from TUM RGB-D sequences (``reloc build-map``).
 
-For every colour frame with a depth frame and a ground-truth pose: ORB on the
-raw image, keypoints undistorted with the camera model, depth read at the raw
-keypoint pixel (where TUM registers depth), back-projected to ``points_cam``
-and moved into the world with ``t_world_cam``. Frames with ``index % every ==
-offset`` are held out: recorded in the map but not mapped.
+For every colour frame with a depth frame and a pose (ground truth, or a given
+trajectory file): ORB on the raw image, keypoints undistorted with the camera
+model, depth read at the raw keypoint pixel (where TUM registers depth),
+back-projected to ``points_cam`` and moved into the world with ``t_world_cam``.
+Frames with ``index % every == offset`` are held out: recorded in the map but not
+mapped. Several recordings go into one map (one world frame: each recording's
+poses as given, each with its own camera); ``append_to`` adds recordings to an
+existing map without extracting its frames again.
 
 With ``jobs > 1`` the frames are processed by spawned worker processes, started
 before the sequence is read so that their start-up overlaps it. The per-frame code
@@ -36,9 +39,18 @@ from reloc._buildworker import (
     worker_init,
 )
 from reloc.camera import Camera, resolve_camera
+from reloc.errors import MapError, SequenceError
 from reloc.features import OrbConfig
-from reloc.mapdb import Features, FrameTable, MapData, check_target, write_map
-from reloc.tum import DEFAULT_MAX_DT_S, Frame, load_sequence
+from reloc.mapdb import (
+    Features,
+    FrameTable,
+    MapData,
+    Recording,
+    check_target,
+    read_map,
+    write_map,
+)
+from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, pose_coverage
 
 logger = logging.getLogger(__name__)
 
@@ -60,6 +72,10 @@ class BuildReport:
     orb: str
     index_kind: str = ""
     timings_s: dict[str, float] = field(default_factory=dict)
+    # one entry per recording added by this build: name, poses (source), n_frames,
+    # n_mapped, n_heldout, skipped (by reason)
+    recordings: list[dict] = field(default_factory=list)
+    n_recordings_kept: int = 0  # recordings of the map appended to
 
 
 def frame_spec(frame: Frame) -> FrameSpec:
@@ -231,19 +247,21 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
 
 
 def _run(
-    root: Path, specs: list[FrameSpec], camera: Camera, orb: OrbConfig,
+    groups: list[tuple[Path, Camera, list[FrameSpec]]], orb: OrbConfig,
     pool: ProcessPoolExecutor | None, workers: int,
     progress: Callable[[Iterable], Iterable] | None,
 ) -> list[FrameArrays]:
-    """``frame_arrays`` of every frame, in order: in this process without a pool, else
-    in the pool's workers (told to exit on return, stopped at once on an error; the
-    caller joins them with ``pool.shutdown(wait=True)``)."""
+    """``frame_arrays`` of every frame of every (root, camera, specs) group, in order: in
+    this process without a pool, else in the pool's workers (told to exit on return,
+    stopped at once on an error; the caller joins them with ``pool.shutdown(wait=True)``)."""
     wrap = progress or (lambda it: it)
     if pool is None:
-        return [frame_arrays(root, spec, camera, orb) for spec in wrap(specs)]
+        flat = [(root, cam, spec) for root, cam, specs in groups for spec in specs]
+        return [frame_arrays(root, spec, cam, orb) for root, cam, spec in wrap(flat)]
     try:
         with _workers_ignore_sigint():  # a submit may start a worker
-            futures = [pool.submit(run_chunk, root, camera, orb, specs[a:b])
+            futures = [pool.submit(run_chunk, root, cam, orb, specs[a:b])
+                       for root, cam, specs in groups
                        for a, b in _chunks(len(specs), workers)]
 
         def results() -> Iterator[FrameArrays]:
@@ -292,9 +310,74 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+@dataclass
+class _Recorded:
+    """One recording read for a build: its frames split into mapped and held out."""
+
+    seq: Sequence
+    camera: Camera
+    mapped: list[Frame]
+    heldout: list[Frame]
+    skipped: dict[str, int]
+
+
+def _split(seq: Sequence, selection: FrameSelection) -> tuple[list[Frame], list[Frame],
+                                                              dict[str, int]]:
+    """Mapped and held-out frames of a sequence, and the mapped-role frames skipped by
+    reason (no depth; no pose: no ground truth, or outside / in a gap of a poses file)."""
+    from_file = seq.poses_source.get("kind") == "file"
+    stamps = np.array([f.timestamp_s for f in seq.frames])
+    valid = np.array([f.t_world_cam is not None for f in seq.frames])
+    why = (pose_coverage(seq.groundtruth, stamps, valid, seq.max_dt_s) if from_file
+           else ["no_groundtruth" if not v else "" for v in valid])
+    mapped: list[Frame] = []
+    heldout: list[Frame] = []
+    skipped = ({"no_depth": 0, "no_pose_outside_trajectory": 0, "no_pose_trajectory_gap": 0}
+               if from_file else {"no_depth": 0, "no_groundtruth": 0})
+    for fr, take, reason in zip(seq.frames, selection.mapped_roles(seq.frames), why,
+                                strict=True):
+        if not take:
+            heldout.append(fr)
+        elif fr.t_world_cam is None:
+            skipped[reason if not from_file else f"no_pose_{reason}"] += 1
+        elif fr.depth is None:
+            skipped["no_depth"] += 1
+        else:
+            mapped.append(fr)
+    return mapped, heldout, skipped
+
+
+def _table(frames: list[Frame], recording: int) -> FrameTable:
+    return FrameTable(
+        index=np.array([f.index for f in frames], np.int64),
+        timestamp_s=np.array([f.timestamp_s for f in frames], np.float64),
+        rgb=[f.rgb for f in frames],
+        depth=[f.depth or "" for f in frames],
+        t_world_cam=np.array(
+            [f.t_world_cam if f.t_world_cam is not None else np.full(7, np.nan)
+             for f in frames], np.float64).reshape(-1, 7),
+        recording=np.full(len(frames), recording, np.int32),
+    )
+
+
+def _check_append(old: MapData, orb: OrbConfig | None, roots: list[Path], path: Path
+                  ) -> OrbConfig:
+    """The ORB settings of a build appending to ``old`` (the map's; given ones must equal
+    them); raises MapError for a mismatch or a recording already in the map."""
+    if orb is not None and orb != old.orb_config:
+        raise MapError(f"ORB settings {orb.name} differ from the map's {old.orb_config.name}",
+                       where=path, hint="append with the map's settings (omit the ORB "
+                       "options), or build a new map")
+    have = {str(Path(r.sequence_dir).resolve()) for r in old.recordings if r.sequence_dir}
+    for root in roots:
+        if str(root.resolve()) in have:
+            raise MapError(f"recording {root} is already in the map", where=path)
+    return old.orb_config
+
+
 def build_map(
-    sequence_dir: str | Path,
-    output: str | Path,
+    sequence_dir: str | Path | list[str | Path],
+    output: str | Path | None,
     *,
     camera: str | Camera | None = None,
     orb: OrbConfig | None = None,
@@ -307,86 +390,97 @@ def build_map(
     jobs: int = 1,
     index: str | None = None,
     progress: Callable[[Iterable], Iterable] | None = None,
+    poses: str | Path | list[str | Path | None] | None = None,
+    append_to: str | Path | None = None,
 ) -> BuildReport:
-    """Build a map of ``sequence_dir`` and write it atomically to ``output``.
+    """Build a map of ``sequence_dir`` (one folder or a list: one recording each) and
+    write it atomically to ``output``.
 
     holdout_every / holdout_offset: frames with ``index % every == offset`` are
     held out (0 = none). range_s / stride: map only the frames in a time range
     (seconds from the first colour frame, end exclusive) and of those every N-th;
-    the frames left out are held out as well (``FrameSelection``). index: retrieval
-    index stored in the map (a kind of ``reloc.index.INDEX_KINDS``, "none", or None
-    for ``reloc.index.DEFAULT_INDEX``).
-    jobs: processes extracting features (1 = this one; the result is identical).
-    progress: optional wrapper of the frame iterator (e.g. tqdm). Returns a
-    ``BuildReport``.
+    the frames left out are held out as well (``FrameSelection``; each applies to
+    every recording). index: retrieval index stored in the map (a kind of
+    ``reloc.index.INDEX_KINDS``, "none", or None for ``reloc.index.DEFAULT_INDEX``).
+    poses: a TUM trajectory file per recording (a list aligned with the folders, None
+    for ``groundtruth.txt``; a single path for a single folder) to pose its frames.
+    camera: the camera of every recording (default: each folder's own).
+    append_to: an existing map the recordings are added to (its frames are kept as
+    they are, the index is rebuilt over all); ``output`` None writes it in place.
+    orb: None = ``OrbConfig()``, or the map's settings when appending (given settings
+    must equal them). jobs: processes extracting features (1 = this one; the result
+    is identical). progress: optional wrapper of the frame iterator (e.g. tqdm).
+    Returns a ``BuildReport``; raises a ``RelocError`` before writing anything.
     """
     t0 = time.perf_counter()
+    roots = [Path(p) for p in (sequence_dir if isinstance(sequence_dir, (list, tuple))
+                               else [sequence_dir])]
+    if not roots:
+        raise ValueError("no sequence folder given")
+    if poses is None or isinstance(poses, (str, Path)):
+        if poses is not None and len(roots) != 1:
+            raise ValueError("give one poses file per sequence folder (a list)")
+        pose_files = [poses] * len(roots) if poses is None else [poses]
+    else:
+        pose_files = list(poses)
+        if len(pose_files) != len(roots):
+            raise ValueError(f"{len(pose_files)} poses files for {len(roots)} sequence folders")
+    resolved = [str(r.resolve()) for r in roots]
+    if len(set(resolved)) != len(resolved):
+        raise SequenceError("a sequence folder is given twice",
+                            where=next(r for r in roots if resolved.count(str(r.resolve())) > 1))
+    old: MapData | None = None
+    if append_to is not None:
+        append_to = Path(append_to)
+        old = read_map(append_to, load_index=False)
+        orb = _check_append(old, orb, roots, append_to)
+        if output is None or Path(output) == append_to:
+            output, overwrite = append_to, True
+    if output is None:
+        raise ValueError("output is required unless appending")
     orb = orb or OrbConfig()
     selection = FrameSelection(range_s=tuple(range_s), stride=stride,  # type: ignore[arg-type]
                                holdout_every=holdout_every, holdout_offset=holdout_offset)
     target = check_target(output, overwrite)
-    root = Path(sequence_dir)
     # start the workers first: they start up while this process reads the sequence
-    early = min(jobs, _listed_frames(root))
+    early = min(jobs, sum(_listed_frames(r) for r in roots))
     pool = _start_pool(early) if early > 1 else None
     try:
-        seq = load_sequence(sequence_dir, max_dt_s=max_dt_s)
-        cam = resolve_camera(camera, seq.root)
-        mapped: list[Frame] = []
-        heldout: list[Frame] = []
-        skipped = {"no_depth": 0, "no_groundtruth": 0}
-        for fr, take in zip(seq.frames, selection.mapped_roles(seq.frames), strict=True):
-            if not take:
-                heldout.append(fr)
-            elif fr.t_world_cam is None:
-                skipped["no_groundtruth"] += 1
-            elif fr.depth is None:
-                skipped["no_depth"] += 1
-            else:
-                mapped.append(fr)
-        if not mapped:
-            from reloc.errors import SequenceError
-
-            raise SequenceError(
-                "no frame can be mapped (each needs depth and ground truth, and not held out"
-                + ("" if selection.is_default else ", in --range and on --stride") + ")",
-                where=seq.root,
-            )
-        if len(mapped) < 2 and pool is not None:  # not worth a worker
+        recs: list[_Recorded] = []
+        for root, pose_file in zip(roots, pose_files, strict=True):
+            seq = load_sequence(root, max_dt_s=max_dt_s, poses=pose_file)
+            mapped, heldout, skipped = _split(seq, selection)
+            if not mapped:
+                raise SequenceError(
+                    "no frame can be mapped (each needs depth and a pose, and not held out"
+                    + ("" if selection.is_default else ", in --range and on --stride") + ")",
+                    where=seq.root,
+                )
+            recs.append(_Recorded(seq, resolve_camera(camera, seq.root), mapped, heldout,
+                                  skipped))
+            if seq.poses_source.get("kind") == "file":
+                logger.info("%s: posed from %s; %d frames without a pose skipped (%d outside "
+                            "the trajectory, %d in gaps between its samples)", seq.root,
+                            pose_file, skipped["no_pose_outside_trajectory"]
+                            + skipped["no_pose_trajectory_gap"],
+                            skipped["no_pose_outside_trajectory"],
+                            skipped["no_pose_trajectory_gap"])
+        n_mapped = sum(len(r.mapped) for r in recs)
+        if n_mapped < 2 and pool is not None:  # not worth a worker
             _stop_pool(pool)
             pool = None
         t_read = time.perf_counter()
-        parts = _run(seq.root, [frame_spec(fr) for fr in mapped], cam, orb, pool, early,
-                     progress)
+        parts = _run([(r.seq.root, r.camera, [frame_spec(fr) for fr in r.mapped])
+                      for r in recs], orb, pool, early, progress)
     except BaseException:
         if pool is not None:
             _stop_pool(pool)
         raise
     t_extract = time.perf_counter()
     try:
-        features = Features.concatenate([Features(*p) for p in parts])
-        counts = [len(p.descriptors) for p in parts]
-        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-
-        def table(frames: list[Frame]) -> FrameTable:
-            return FrameTable(
-                index=np.array([f.index for f in frames], np.int64),
-                timestamp_s=np.array([f.timestamp_s for f in frames], np.float64),
-                rgb=[f.rgb for f in frames],
-                depth=[f.depth or "" for f in frames],
-                t_world_cam=np.array(
-                    [f.t_world_cam if f.t_world_cam is not None else np.full(7, np.nan)
-                     for f in frames], np.float64).reshape(-1, 7),
-            )
-
-        data = MapData(
-            camera=cam, orb_config=orb, frames=table(mapped), feature_offsets=offsets,
-            features=features, heldout=table(heldout),
-            sequence_dir=str(seq.root.resolve()), sequence_name=seq.name, max_dt_s=max_dt_s,
-            holdout_every=holdout_every, holdout_offset=holdout_offset,
-            build={"n_frames": len(seq.frames), "skipped": skipped, "dropped": seq.dropped,
-                   "jobs": jobs, "selection": selection.to_dict()},
-        )
+        data = _assemble(old, recs, parts, orb, max_dt_s, holdout_every, holdout_offset,
+                         jobs, selection)
+        features = data.features
         if index is None:
             from reloc.index import DEFAULT_INDEX as index
         if index != "none":
@@ -402,17 +496,70 @@ def build_map(
     finally:
         if pool is not None:  # the workers have exited meanwhile
             pool.shutdown(wait=True)
-    n_feat = np.diff(offsets)
-    valid = np.isfinite(features.depth_m)
+    n_feat = np.array([len(p.descriptors) for p in parts])
+    valid = sum(int(np.isfinite(p.depth_m).sum()) for p in parts)
+    skipped_all: dict[str, int] = {}
+    for r in recs:
+        for k, v in r.skipped.items():
+            skipped_all[k] = skipped_all.get(k, 0) + v
     report = BuildReport(
-        path=target, n_frames=len(seq.frames), n_mapped=len(mapped), n_heldout=len(heldout),
-        skipped=skipped, mean_features=float(n_feat.mean()),
-        mean_features_with_depth=float(valid.sum() / len(mapped)),
-        size_bytes=target.stat().st_size, seconds=t_end - t0, camera=cam.name, orb=orb.name,
+        path=target, n_frames=sum(len(r.seq.frames) for r in recs), n_mapped=n_mapped,
+        n_heldout=sum(len(r.heldout) for r in recs),
+        skipped=skipped_all, mean_features=float(n_feat.mean()),
+        mean_features_with_depth=float(valid / n_mapped),
+        size_bytes=target.stat().st_size, seconds=t_end - t0,
+        camera=", ".join(dict.fromkeys(r.camera.name for r in recs)), orb=orb.name,
         index_kind=data.index_kind or "none",
         timings_s={"read": t_read - t0, "extract": t_extract - t_read,
                    "index": t_index - t_extract, "write": t_end - t_index},
+        recordings=[_recording_report(r) for r in recs],
+        n_recordings_kept=0 if old is None else len(old.recordings),
     )
     logger.info("built %s: %d frames mapped, %d held out in %.1f s", target, report.n_mapped,
                 report.n_heldout, report.seconds)
     return report
+
+
+def _recording_report(r: _Recorded) -> dict:
+    return {"name": r.seq.name, "sequence_dir": str(r.seq.root.resolve()),
+            "poses": r.seq.poses_source, "n_frames": len(r.seq.frames),
+            "n_mapped": len(r.mapped), "n_heldout": len(r.heldout), "skipped": r.skipped}
+
+
+def _assemble(old: MapData | None, recs: list[_Recorded], parts: list[FrameArrays],
+              orb: OrbConfig, max_dt_s: float, holdout_every: int, holdout_offset: int,
+              jobs: int, selection: FrameSelection) -> MapData:
+    """The ``MapData`` of the new recordings' frames (after those of ``old``, if any)."""
+    first = len(old.recordings) if old is not None else 0
+    frames = [old.frames] if old is not None else []
+    heldout = [old.heldout] if old is not None else []
+    features = [old.features] if old is not None else []
+    counts = [np.diff(old.feature_offsets)] if old is not None else []
+    for i, r in enumerate(recs):
+        frames.append(_table(r.mapped, first + i))
+        heldout.append(_table(r.heldout, first + i))
+    features += [Features(*p) for p in parts]
+    counts.append(np.array([len(p.descriptors) for p in parts], np.int64))
+    offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts))]).astype(np.int64)
+    recordings = (list(old.recordings) if old is not None else []) + [
+        Recording(r.seq.name, str(r.seq.root.resolve()), r.camera, r.seq.poses_source)
+        for r in recs]
+    build_info = {
+        "n_frames": sum(len(r.seq.frames) for r in recs),
+        "skipped": {k: sum(r.skipped.get(k, 0) for r in recs)
+                    for k in dict.fromkeys(k for r in recs for k in r.skipped)},
+        "dropped": recs[0].seq.dropped, "jobs": jobs, "selection": selection.to_dict(),
+        "recordings": [_recording_report(r) for r in recs],
+    }
+    if old is not None:
+        build_info = {**old.build, "appended": [*old.build.get("appended", []), build_info]}
+    return MapData(
+        camera=recordings[0].camera, orb_config=orb, frames=FrameTable.concatenate(frames),
+        feature_offsets=offsets, features=Features.concatenate(features),
+        heldout=FrameTable.concatenate(heldout),
+        sequence_dir=recordings[0].sequence_dir, sequence_name=recordings[0].name,
+        max_dt_s=old.max_dt_s if old is not None else max_dt_s,
+        holdout_every=old.holdout_every if old is not None else holdout_every,
+        holdout_offset=old.holdout_offset if old is not None else holdout_offset,
+        build=build_info, recordings=recordings,
+    )

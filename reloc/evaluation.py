@@ -207,34 +207,46 @@ def _stamp_key(t: float) -> int:
     return int(round(float(t) * 1e6))
 
 
-def same_recording(seq: Sequence, data: MapData) -> bool:
-    """True when the map was built from this folder (see the module docstring)."""
-    try:
-        if data.sequence_dir and Path(data.sequence_dir).resolve() == seq.root.resolve():
-            return True
-    except OSError:
-        pass
-    if not data.sequence_name or data.sequence_name != seq.name:
-        return False
+def matching_recording(seq: Sequence, data: MapData) -> int | None:
+    """The map's recording built from this folder (see the module docstring), or None."""
+    for r, rec in enumerate(data.recordings):
+        try:
+            if rec.sequence_dir and Path(rec.sequence_dir).resolve() == seq.root.resolve():
+                return r
+        except OSError:
+            pass
     by_stamp = {_stamp_key(f.timestamp_s): f.rgb for f in seq.frames}
-    return all(by_stamp.get(_stamp_key(t)) == rgb
-               for t, rgb in zip(data.frames.timestamp_s, data.frames.rgb, strict=True))
+    for r, rec in enumerate(data.recordings):
+        if not rec.name or rec.name != seq.name:
+            continue
+        mine = np.flatnonzero(data.frames.recording == r)
+        if all(by_stamp.get(_stamp_key(data.frames.timestamp_s[f])) == data.frames.rgb[f]
+               for f in mine):
+            return r
+    return None
+
+
+def same_recording(seq: Sequence, data: MapData) -> bool:
+    """True when (one recording of) the map was built from this folder."""
+    return matching_recording(seq, data) is not None
 
 
 def select_queries(seq: Sequence, data: MapData) -> tuple[list[Frame], str, dict[str, int]]:
     """The query frames (with ground truth, not in the map), the source, and counts of
     frames left out (``no_groundtruth``, ``in_map``)."""
-    if same_recording(seq, data):
+    recording = matching_recording(seq, data)
+    if recording is not None:
         held = data.heldout
-        if len(held) == 0:
+        mine = np.flatnonzero(np.asarray(held.recording) == recording)
+        if len(mine) == 0:
             raise EvaluationError(
                 "the map was built from this sequence without held-out frames, so it has "
                 "no queries", where=seq.root,
                 hint="rebuild the map with --holdout-every N, or evaluate another folder")
         frames: list[Frame] = []
         no_gt = 0
-        for idx, stamp in zip(held.index, held.timestamp_s, strict=True):
-            i = int(idx)
+        for row in mine:
+            i, stamp = int(held.index[row]), held.timestamp_s[row]
             if not (0 <= i < len(seq.frames)) or \
                     _stamp_key(seq.frames[i].timestamp_s) != _stamp_key(stamp):
                 raise EvaluationError(
@@ -376,7 +388,12 @@ def _difficulty(rec: QueryRecord, data: MapData, depth: np.ndarray | None,
     best_view = rec.result.best_frame
     if best_view is not None and best_view not in scan:
         scan = np.append(scan, best_view)
-    ov = view_overlaps(depth, camera, gt, poses[scan], data.camera)
+    ov = np.full(len(scan), np.nan)
+    rec_of = np.asarray(data.frames.recording)[scan]
+    for r in np.unique(rec_of):  # each recording's views with its own camera
+        sel = np.flatnonzero(rec_of == r)
+        ov[sel] = view_overlaps(depth, camera, gt, poses[scan[sel]],
+                                data.recordings[int(r)].camera)
     if np.isfinite(ov).any():
         i = int(np.nanargmax(ov))
         rec.overlap_max, rec.overlap_max_frame = float(ov[i]), int(scan[i])
@@ -489,6 +506,8 @@ def map_info(data: MapData) -> dict[str, Any]:
         "n_features": int(counts.sum()),
         "orb_config": data.orb_config.name,
         "camera": data.camera.name,
+        "recordings": [{"name": r.name, "camera": r.camera.name, "poses": r.poses.get("kind")}
+                       for r in data.recordings],
         "index_kind": data.index_kind or None,
         "format_version": data.format_version,
         "reloc_version": data.reloc_version,
@@ -517,7 +536,8 @@ def evaluate(
     (applied to the negatives as well). max_dt_s: association tolerance of depth and
     ground truth (default: the map's, or ``DEFAULT_MAX_DT_S`` before the map is read).
     progress: optional wrapper of the iterable of images (e.g. tqdm). camera: the query
-    camera when it differs from the map's (only with a map path). jobs: queries run at
+    camera when it differs from the map's (only with a map path; default: the camera of
+    the map's recording of ``sequence_dir``, else the map's first). jobs: queries run at
     once in threads (OpenCV and faiss release the GIL; the results are the same and in
     the same order). Raises EvaluationError (or another RelocError) for bad input.
     """
@@ -550,6 +570,9 @@ def evaluate(
         localizer = load_localizer(map_path_or_localizer, config, camera)
         if max_dt_s is None and localizer.data.max_dt_s != seq.max_dt_s:
             seq = load_sequence(sequence_dir, max_dt_s=localizer.data.max_dt_s)
+        recording = matching_recording(seq, localizer.data)
+        if camera is None and recording is not None:
+            localizer.camera = localizer.data.recordings[recording].camera
     data = localizer.data
     frames, source, left_out = select_queries(seq, data)
     n_available = len(frames)

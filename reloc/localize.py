@@ -248,7 +248,8 @@ class Localizer:
     def frame_info(self, f: int) -> dict[str, Any]:
         fr = self.data.frames
         return {"index": int(fr.index[f]), "timestamp": float(fr.timestamp_s[f]),
-                "rgb": fr.rgb[f], "map_frame": int(f)}
+                "rgb": fr.rgb[f], "map_frame": int(f),
+                "recording": self.data.recordings[int(fr.recording[f])].name}
 
     # ------------------------------------------------------------------ the pipeline
 
@@ -408,7 +409,7 @@ class Localizer:
             sel = np.linspace(0, len(sel) - 1, MAX_TWO_VIEW_POINTS).astype(int)
         pm = self.data.features.keypoints_undist[m.map_rows[sel]].astype(np.float64)
         pq = feats.undist[m.query_idx[sel]]
-        K_m, K_q = self.data.camera.K, self.camera.K
+        K_m, K_q = self.data.frame_camera(cand.frame).K, self.camera.K
         hom = homography_pose(pm, pq, K_m, K_q, ransac_px=cfg.homography_ransac_px)
         ess = essential_pose(pm, pq, K_m, K_q, ransac_px=cfg.essential_ransac_px)
         return hom, ess

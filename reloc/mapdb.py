@@ -1,14 +1,16 @@
 """The HDF5 map file: the only module that imports h5py.
 
-Layout (``FORMAT_VERSION`` 1)
+Layout (``FORMAT_VERSION`` 2; version 1 lacks the recordings and reads as one)
 -----------------------------
 Root attributes
     format_version (int), reloc_version (str), created_utc (str, ISO 8601),
     orb_config (JSON of ``OrbConfig``), camera (JSON of ``Camera``: fx fy cx cy
-    dist width height depth_scale name), sequence_dir (str, absolute),
-    sequence_name (str), max_dt_s (float, association tolerance),
-    holdout_every (int, 0 = none), holdout_offset (int), build (JSON: anything
-    else about the build, e.g. counts of skipped frames).
+    dist width height depth_scale name; the first recording's), sequence_dir (str,
+    absolute), sequence_name (str) (both the first recording's), max_dt_s (float,
+    association tolerance), holdout_every (int, 0 = none), holdout_offset (int),
+    build (JSON: anything else about the build, e.g. counts of skipped frames),
+    recordings (JSON list, one per recording: name, sequence_dir, camera, poses --
+    where the poses came from: kind groundtruth|file, path, sha256, n_samples, span_s).
 ``/camera/K`` (3, 3) float64 and ``/camera/dist`` (5,) float64 (k1 k2 p1 p2 k3)
     the same camera as arrays, for other tools.
 ``/frames`` the F mapped frames, in sequence order
@@ -16,10 +18,11 @@ Root attributes
     timestamp_s (F,) float64    colour timestamp
     rgb (F,) str, depth (F,) str  paths relative to sequence_dir
     t_world_cam (F, 7) float64  tx ty tz qx qy qz qw (TUM order), camera -> world
+    recording (F,) int32        the frame's recording (position in ``recordings``)
     feature_offsets (F+1,) int64  features of frame f are rows offsets[f]:offsets[f+1]
 ``/heldout`` the H frames left out of the map (the queries of ``reloc evaluate``)
     index, timestamp_s, rgb, depth ('' when none), t_world_cam (NaN rows when no
-    ground truth), same dtypes as /frames
+    ground truth), recording, same dtypes as /frames
 ``/features`` N = offsets[-1] rows, contiguous over all mapped frames
     keypoints (N, 6) float32    x y size angle octave response (raw pixels)
     keypoints_undist (N, 2) float32  undistorted pixel coordinates
@@ -69,8 +72,8 @@ from reloc.features import OrbConfig
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
-SUPPORTED_VERSIONS = (1,)
+FORMAT_VERSION = 2
+SUPPORTED_VERSIONS = (1, 2)
 _STR = h5py.string_dtype(encoding="utf-8")
 
 
@@ -83,6 +86,11 @@ class FrameTable:
     rgb: list[str]
     depth: list[str]
     t_world_cam: np.ndarray
+    recording: np.ndarray | None = None  # (M,) int32; None = all in recording 0
+
+    def __post_init__(self) -> None:
+        if self.recording is None:
+            self.recording = np.zeros(len(self.index), np.int32)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -90,6 +98,33 @@ class FrameTable:
     @classmethod
     def empty(cls) -> FrameTable:
         return cls(np.zeros(0, np.int64), np.zeros(0), [], [], np.zeros((0, 7)))
+
+    @classmethod
+    def concatenate(cls, tables: list[FrameTable]) -> FrameTable:
+        tables = [t for t in tables if len(t)] or [cls.empty()]
+        return cls(
+            index=np.concatenate([np.asarray(t.index, np.int64) for t in tables]),
+            timestamp_s=np.concatenate([np.asarray(t.timestamp_s, np.float64) for t in tables]),
+            rgb=[r for t in tables for r in t.rgb], depth=[d for t in tables for d in t.depth],
+            t_world_cam=np.concatenate([np.asarray(t.t_world_cam, np.float64).reshape(-1, 7)
+                                        for t in tables]),
+            recording=np.concatenate([np.asarray(t.recording, np.int32) for t in tables]))
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One recording of a map: its folder, camera and where its poses came from
+    (``poses``: ``reloc.tum.Sequence.poses_source``; ``{"kind": "groundtruth"}`` for maps
+    of format version 1)."""
+
+    name: str
+    sequence_dir: str
+    camera: Camera
+    poses: dict[str, Any] = field(default_factory=lambda: {"kind": "groundtruth"})
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "sequence_dir": self.sequence_dir,
+                "camera": self.camera.to_dict(), "poses": self.poses}
 
 
 @dataclass
@@ -151,10 +186,19 @@ class MapData:
     reloc_version: str = __version__
     created_utc: str = ""
     path: Path | None = None
+    recordings: list[Recording] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.recordings:  # one implicit recording (maps of format version 1)
+            self.recordings = [Recording(self.sequence_name, self.sequence_dir, self.camera)]
 
     @property
     def n_frames(self) -> int:
         return len(self.frames)
+
+    def frame_camera(self, f: int) -> Camera:
+        """The camera of mapped frame ``f`` (its recording's)."""
+        return self.recordings[int(self.frames.recording[f])].camera
 
     def frame_slice(self, f: int) -> slice:
         return slice(int(self.feature_offsets[f]), int(self.feature_offsets[f + 1]))
@@ -176,9 +220,14 @@ class MapData:
             m = len(index)
             stamps = np.asarray(t.timestamp_s)
             poses = np.asarray(t.t_world_cam)
+            rec = np.asarray(t.recording)
             if (stamps.shape != (m,) or len(t.rgb) != m or len(t.depth) != m
-                    or poses.shape != (m, 7)):
+                    or poses.shape != (m, 7) or rec.shape != (m,)):
                 raise MapError(f"{table_name} columns differ in length", where=self.path)
+            if m and (rec.dtype.kind not in "iu" or rec.min() < 0
+                      or rec.max() >= len(self.recordings)):
+                raise MapError(f"{table_name}/recording names a recording the map does not "
+                               f"have ({len(self.recordings)})", where=self.path)
         if not np.isfinite(np.asarray(self.frames.t_world_cam, np.float64)).all():
             raise MapError("a mapped frame has a non-finite pose", where=self.path,
                            hint="the map is damaged; rebuild it")
@@ -374,6 +423,7 @@ def _write_table(group: h5py.Group, table: FrameTable) -> None:
     group.create_dataset("rgb", data=np.asarray(table.rgb, dtype=object), dtype=_STR)
     group.create_dataset("depth", data=np.asarray(table.depth, dtype=object), dtype=_STR)
     group.create_dataset("t_world_cam", data=np.asarray(table.t_world_cam, np.float64))
+    group.create_dataset("recording", data=np.asarray(table.recording, np.int32))
 
 
 def write_map(target: str | Path, data: MapData, overwrite: bool = False) -> Path:
@@ -397,6 +447,7 @@ def write_map(target: str | Path, data: MapData, overwrite: bool = False) -> Pat
             a["holdout_every"] = int(data.holdout_every)
             a["holdout_offset"] = int(data.holdout_offset)
             a["build"] = json.dumps(data.build)
+            a["recordings"] = json.dumps([r.to_dict() for r in data.recordings])
             cam = h5.create_group("camera")
             cam.create_dataset("K", data=data.camera.K)
             cam.create_dataset("dist", data=data.camera.dist_coeffs)
@@ -441,7 +492,9 @@ def _dataset(h5: h5py.File, name: str, path: Path) -> np.ndarray:
     return obj[()]
 
 
-def _read_table(h5: h5py.File, group: str, path: Path) -> FrameTable:
+def _read_table(h5: h5py.File, group: str, path: Path, version: int) -> FrameTable:
+    recording = (np.asarray(_dataset(h5, f"{group}/recording", path), np.int32)
+                 if version >= 2 else None)
     return FrameTable(
         index=np.asarray(_dataset(h5, f"{group}/index", path), np.int64),
         timestamp_s=np.asarray(_dataset(h5, f"{group}/timestamp_s", path), np.float64),
@@ -449,7 +502,25 @@ def _read_table(h5: h5py.File, group: str, path: Path) -> FrameTable:
         depth=[str(s) for s in _dataset(h5, f"{group}/depth", path)],
         t_world_cam=np.asarray(_dataset(h5, f"{group}/t_world_cam", path),
                                np.float64).reshape(-1, 7),
+        recording=recording,
     )
+
+
+def _recordings(h5: h5py.File, path: Path, version: int) -> list[Recording]:
+    """The recordings of a version-2 map ([] for version 1: one implicit recording)."""
+    if version < 2:
+        return []
+    items = _json_attr(h5, "recordings", path)
+    if not isinstance(items, list) or not items:
+        raise MapError("root attribute 'recordings' is not a non-empty JSON list", where=path)
+    out = []
+    for i, d in enumerate(items):
+        try:
+            out.append(Recording(name=str(d["name"]), sequence_dir=str(d["sequence_dir"]),
+                                 camera=Camera.from_dict(d["camera"]), poses=dict(d["poses"])))
+        except (CameraError, KeyError, TypeError, ValueError) as exc:
+            raise MapError(f"recording {i} is malformed: {exc}", where=path) from None
+    return out
 
 
 def _attr(h5: h5py.File, name: str, path: Path) -> Any:
@@ -562,13 +633,13 @@ def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> Ma
             except (CameraError, TypeError, ValueError) as exc:
                 raise MapError(f"bad camera settings: {exc}", where=path) from None
             orb = _orb_config(_json_attr(h5, "orb_config", path), path)
-            frames = _read_table(h5, "frames", path)
+            frames = _read_table(h5, "frames", path, version)
             offsets = np.asarray(_dataset(h5, "frames/feature_offsets", path), np.int64)
             feats = Features(**{
                 name: _array(h5, f"features/{name}", path, mmap)
                 for name in _FEATURE_DTYPES
             })
-            heldout = _read_table(h5, "heldout", path)
+            heldout = _read_table(h5, "heldout", path, version)
             blob = None
             kind, params = "", {}
             if load_index and "index" in h5:
@@ -589,6 +660,7 @@ def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> Ma
                 index_blob=blob, index_kind=kind, index_params=params,
                 format_version=version, reloc_version=str(_attr(h5, "reloc_version", path)),
                 created_utc=str(_attr(h5, "created_utc", path)), path=path,
+                recordings=_recordings(h5, path, version),
             )
     except MapError:
         raise
@@ -634,4 +706,8 @@ def map_summary(path: str | Path) -> dict[str, Any]:
         "index_kind": data.index_kind,
         "size_bytes": Path(path).stat().st_size,
         "build": data.build,
+        "recordings": [
+            {**r.to_dict(), "n_frames": int((data.frames.recording == i).sum()),
+             "n_heldout": int((data.heldout.recording == i).sum())}
+            for i, r in enumerate(data.recordings)],
     }

@@ -18,6 +18,9 @@ Association (``load_sequence``): every colour frame is paired with the nearest
 depth frame within ``max_dt_s`` (default 0.02 s), and gets a ground-truth pose
 interpolated between the two bracketing samples (linear translation, slerp
 rotation) when both lie within ``max_dt_s`` of it; otherwise it has no pose.
+With ``poses`` (a trajectory of any SLAM run, e.g. keyframes only) the frames are
+posed from it instead: interpolated as above, else the nearest sample within
+``max_dt_s`` (``pose_coverage`` says why the others have none).
 """
 
 from __future__ import annotations
@@ -85,7 +88,12 @@ class Frame:
 
 @dataclass
 class Sequence:
-    """A TUM RGB-D sequence folder with its frames associated."""
+    """A TUM RGB-D sequence folder with its frames associated.
+
+    groundtruth: the trajectory the frames were posed from (``groundtruth.txt``, or
+    the ``poses`` file of ``load_sequence``); poses_source: where it came from
+    (``{"kind": "groundtruth" | "file", "path", "sha256", "n_samples", "span_s"}``).
+    """
 
     root: Path
     frames: list[Frame]
@@ -93,6 +101,7 @@ class Sequence:
     max_dt_s: float
     n_depth: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
+    poses_source: dict = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -210,12 +219,15 @@ def read_file_list(source: PathOrHandle) -> tuple[np.ndarray, list[str]]:
     return stamps, names
 
 
-def read_trajectory(source: PathOrHandle) -> Trajectory:
-    """Read a TUM trajectory (``groundtruth.txt`` or an estimate)."""
+def read_trajectory(source: PathOrHandle, min_samples: int = 0) -> Trajectory:
+    """Read a TUM trajectory (``groundtruth.txt`` or an estimate).
+
+    min_samples: fewer data rows than this raise ``FormatError`` (at the last line).
+    """
     cols = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
     data: list[list[float]] = []
     lines: list[int] = []
-    name = "<stream>"
+    name = str(source) if isinstance(source, (str, Path)) else "<stream>"
     for name, lineno, tokens in _rows(source, 8, "timestamp tx ty tz qx qy qz qw"):
         row = [_float(tok, name, lineno, i + 1, cols[i]) for i, tok in enumerate(tokens)]
         norm = math.sqrt(sum(v * v for v in row[4:8]))
@@ -228,6 +240,11 @@ def read_trajectory(source: PathOrHandle) -> Trajectory:
         data.append(row)
         lines.append(lineno)
     _check_increasing([r[0] for r in data], lines, name)
+    if len(data) < min_samples:
+        raise FormatError(
+            f"{len(data)} pose sample{'s' if len(data) != 1 else ''}, a trajectory needs at "
+            f"least {min_samples}", where=f"{name}:{lines[-1] if lines else 1}",
+            hint="rows: timestamp tx ty tz qx qy qz qw")
     arr = np.asarray(data, dtype=np.float64).reshape(-1, 8)
     return Trajectory(arr[:, 0].copy(), arr[:, 1:4].copy(), arr[:, 4:8].copy())
 
@@ -292,14 +309,17 @@ def nearest_within(stamps_s: np.ndarray, queries_s: np.ndarray, max_dt_s: float)
 
 
 def interpolate_poses(
-    traj: Trajectory, queries_s: np.ndarray, max_dt_s: float = DEFAULT_MAX_DT_S
+    traj: Trajectory, queries_s: np.ndarray, max_dt_s: float = DEFAULT_MAX_DT_S,
+    nearest_fallback: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Poses at ``queries_s`` by interpolation between the bracketing samples.
 
     A query gets a pose only if the samples just before and just after it (or
     one exactly at it) lie within ``max_dt_s``. Translation is linear, rotation
-    is slerp. Returns poses (M, 7) tx ty tz qx qy qz qw (NaN where invalid) and
-    valid (M,) bool.
+    is slerp. With ``nearest_fallback`` a query without such a pair takes the pose
+    of the nearest sample when that lies within ``max_dt_s`` (keyframe-only
+    trajectories: samples far apart are never interpolated between). Returns poses
+    (M, 7) tx ty tz qx qy qz qw (NaN where invalid) and valid (M,) bool.
     """
     q = np.asarray(queries_s, dtype=np.float64).reshape(-1)
     out = np.full((len(q), 7), np.nan)
@@ -335,17 +355,54 @@ def interpolate_poses(
                 quat = -quat
             out[todo[k], 3:] = quat
         valid[todo] = True
+    if nearest_fallback:
+        near = nearest_within(ts, q, max_dt_s)
+        take = np.flatnonzero(~valid & (near >= 0))
+        out[take, :3] = traj.positions_xyz[near[take]]
+        out[take, 3:] = traj.quats_xyzw[near[take]]
+        valid[take] = True
     return out, valid
 
 
+NO_POSE_OUTSIDE = "outside_trajectory"  # before the first or after the last sample
+NO_POSE_GAP = "trajectory_gap"  # between two samples, neither within max_dt_s
+
+
+def pose_coverage(traj: Trajectory, queries_s: np.ndarray, valid: np.ndarray,
+                  max_dt_s: float) -> list[str]:
+    """Why each query without a pose (``valid`` False) has none: ``NO_POSE_OUTSIDE``
+    or ``NO_POSE_GAP``; "" for the queries that have one."""
+    q = np.asarray(queries_s, dtype=np.float64).reshape(-1)
+    ts = traj.timestamps_s
+    tol = max_dt_s + TIME_EPS_S
+    out = []
+    for t, ok in zip(q, valid, strict=True):
+        if ok:
+            out.append("")
+        elif len(ts) == 0 or t < ts[0] - tol or t > ts[-1] + tol:
+            out.append(NO_POSE_OUTSIDE)
+        else:
+            out.append(NO_POSE_GAP)
+    return out
+
+
+def _file_digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def load_sequence(
-    root: str | Path, max_dt_s: float = DEFAULT_MAX_DT_S, check_files: bool = True
+    root: str | Path, max_dt_s: float = DEFAULT_MAX_DT_S, check_files: bool = True,
+    poses: str | Path | None = None,
 ) -> Sequence:
     """Read and associate a TUM RGB-D sequence folder.
 
     Every colour frame of rgb.txt becomes a ``Frame`` (in file order). Frames
     without depth or pose stay in the list (with ``depth``/``t_world_cam`` None)
     so that indices match rgb.txt; ``Sequence.dropped`` counts them by reason.
+    poses: a TUM trajectory file to pose the frames from instead of
+    ``groundtruth.txt`` (which is then not needed); see the module docstring.
     """
     root = Path(root)
     if not _exists(root):
@@ -359,7 +416,7 @@ def load_sequence(
     if empty:
         raise SequenceError("folder is empty", where=root,
                             hint="a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt")
-    for required in ("rgb.txt", "depth.txt", "groundtruth.txt"):
+    for required in ("rgb.txt", "depth.txt") + (("groundtruth.txt",) if poses is None else ()):
         if (root / required).is_dir():
             raise SequenceError("is a folder, expected a text file", where=root / required)
         if not _is_file(root / required):
@@ -371,7 +428,14 @@ def load_sequence(
         raise ValueError(f"max_dt must be a positive number of seconds, got {max_dt_s}")
     rgb_ts, rgb_names, rgb_lines = _read_file_list(root / "rgb.txt")
     depth_ts, depth_names, depth_lines = _read_file_list(root / "depth.txt")
-    gt = read_trajectory(root / "groundtruth.txt")
+    if poses is None:
+        gt_path = root / "groundtruth.txt"
+        gt = read_trajectory(gt_path)
+        source_kind = "groundtruth"
+    else:
+        gt_path = Path(poses)
+        gt = read_trajectory(gt_path, min_samples=2)
+        source_kind = "file"
     if len(rgb_ts) == 0:
         raise SequenceError("rgb.txt lists no frames", where=root / "rgb.txt")
     if len(gt) == 0:
@@ -386,11 +450,13 @@ def load_sequence(
                         f"{rel} (listed here) {what}", where=f"{root / list_name}:{lineno}",
                         hint="restore the file or remove its line")
     depth_idx = nearest_within(depth_ts, rgb_ts, max_dt_s)
-    poses, valid = interpolate_poses(gt, rgb_ts, max_dt_s)
+    frame_poses, valid = interpolate_poses(gt, rgb_ts, max_dt_s,
+                                           nearest_fallback=poses is not None)
     if not valid.any():
         raise SequenceError(
-            f"no colour frame has ground truth within {max_dt_s} s", where=root / "groundtruth.txt",
-            hint="check that rgb.txt and groundtruth.txt come from the same recording, "
+            f"no colour frame has {'ground truth' if poses is None else 'a pose'} within "
+            f"{max_dt_s} s", where=gt_path,
+            hint=f"check that rgb.txt and {gt_path.name} come from the same recording, "
             "or raise --max-dt",
         )
     frames = []
@@ -400,16 +466,22 @@ def load_sequence(
             index=i, timestamp_s=float(t), rgb=name,
             depth=depth_names[j] if j >= 0 else None,
             depth_timestamp_s=float(depth_ts[j]) if j >= 0 else None,
-            t_world_cam=poses[i].copy() if valid[i] else None,
+            t_world_cam=frame_poses[i].copy() if valid[i] else None,
         ))
-    dropped = {
-        "no_depth": int((depth_idx < 0).sum()),
-        "no_groundtruth": int((~valid).sum()),
-    }
+    dropped = {"no_depth": int((depth_idx < 0).sum())}
+    if poses is None:
+        dropped["no_groundtruth"] = int((~valid).sum())
+    else:
+        reasons = pose_coverage(gt, rgb_ts, valid, max_dt_s)
+        for reason in (NO_POSE_OUTSIDE, NO_POSE_GAP):
+            dropped[f"no_pose_{reason}"] = reasons.count(reason)
+    source = {"kind": source_kind, "path": str(gt_path.resolve()),
+              "sha256": _file_digest(gt_path), "n_samples": len(gt),
+              "span_s": [float(gt.timestamps_s[0]), float(gt.timestamps_s[-1])]}
     logger.info(
         "%s: %d colour frames, %d depth frames, %d without depth within %.3f s, "
-        "%d without ground truth", root, len(frames), len(depth_ts), dropped["no_depth"],
-        max_dt_s, dropped["no_groundtruth"],
+        "%d without a pose from %s", root, len(frames), len(depth_ts), dropped["no_depth"],
+        max_dt_s, int((~valid).sum()), gt_path,
     )
     return Sequence(root=root, frames=frames, groundtruth=gt, max_dt_s=max_dt_s,
-                    n_depth=len(depth_ts), dropped=dropped)
+                    n_depth=len(depth_ts), dropped=dropped, poses_source=source)

@@ -606,8 +606,8 @@ MAP_CASES = {
     "text": (None, "not an HDF5 map file"),
     "empty": (None, "empty file (0 bytes)"),
     "half": (None, "truncated map file"),
-    "newer": (lambda h: h.attrs.__setitem__("format_version", 2),
-              "format_version 2 is not supported; this reloc"),
+    "newer": (lambda h: h.attrs.__setitem__("format_version", 3),
+              "format_version 3 is not supported; this reloc"),
     "older": (lambda h: h.attrs.__setitem__("format_version", 0),
               "format_version 0 is not supported"),
     "no_descriptors": (lambda h: h.__delitem__("features/descriptors"),
@@ -632,7 +632,7 @@ MAP_CASES = {
 
 
 def _zero_frames(h5):
-    for name in ("index", "timestamp_s", "rgb", "depth", "t_world_cam"):
+    for name in ("index", "timestamp_s", "rgb", "depth", "t_world_cam", "recording"):
         data = h5[f"frames/{name}"][()]
         _replace(h5, f"frames/{name}", data[:0])
     _replace(h5, "frames/feature_offsets", np.zeros(1, np.int64))

@@ -60,7 +60,7 @@ def test_round_trip_every_array_and_attribute(tmp_path):
     assert (back.holdout_every, back.holdout_offset, back.build) == (2, 0, {"jobs": 2})
     assert back.index_kind == "test" and back.index_params == {"a": 1}
     np.testing.assert_array_equal(back.index_blob, data.index_blob)
-    assert back.format_version == 1
+    assert back.format_version == 2
     np.testing.assert_array_equal(back.feature_frame, np.repeat([0, 1, 2], 5))
 
 
