@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -153,6 +154,12 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
                                  min_match_ratio, ransac_px)
     cam = resolve_camera(camera) if camera else None
     localizer = load_localizer(map_path, config, cam)
+    cameras = {r.camera for r in localizer.data.recordings}
+    if cam is None and len(cameras) > 1:
+        logging.getLogger("reloc.cli").warning(
+            "the map's recordings have %d cameras; the images are taken as %s's (%s): pass "
+            "--camera if they are not", len(cameras), localizer.data.recordings[0].name,
+            localizer.camera.name)
     runner = QueryRunner(localizer, groundtruth=groundtruth)
     paths = iter_image_paths(images, from_list)
     n_done = n_localized = 0
