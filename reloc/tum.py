@@ -14,13 +14,11 @@ line number, the column count and the offending token. Timestamps must increase
 strictly. Quaternions within ``QUAT_NORM_TOL`` of unit length are normalised;
 others are rejected. q and -q are the same rotation; we keep the sign as read.
 
-Association (``load_sequence``): every colour frame is paired with the nearest
-depth frame within ``max_dt_s`` (default 0.02 s), and gets a ground-truth pose
-interpolated between the two bracketing samples (linear translation, slerp
-rotation) when both lie within ``max_dt_s`` of it; otherwise it has no pose.
-With ``poses`` (a trajectory of any SLAM run, e.g. keyframes only) the frames are
-posed from it instead: interpolated as above, else the nearest sample within
-``max_dt_s`` (``pose_coverage`` says why the others have none).
+Association (``load_sequence``): every colour frame gets the nearest depth frame within
+``max_dt_s`` (0.02 s) and a pose interpolated between the two bracketing samples (linear
+translation, slerp rotation) when both lie within ``max_dt_s``; with a ``poses`` file (any
+SLAM run, keyframes only too) instead of ground truth, else the nearest sample within
+``max_dt_s`` (``pose_coverage`` says why the other frames have none).
 """
 
 from __future__ import annotations
