@@ -2,7 +2,7 @@
 numpy release the GIL while they compute).
 
 One pool per process, one thread per core, created on first use (nothing at import
-time). Work submitted here must not itself wait for this pool.
+time). Work submitted from a pool thread runs in that thread.
 """
 
 from __future__ import annotations
@@ -15,15 +15,25 @@ from typing import Any, TypeVar
 
 T = TypeVar("T")
 
+_PREFIX = "reloc-worker"
 _POOL: ThreadPoolExecutor | None = None
 _LOCK = threading.Lock()
 
 
 def background(fn: Callable[..., T], *args: Any, **kwargs: Any) -> Future[T]:
-    """Run ``fn(*args, **kwargs)`` in the process' worker pool."""
+    """Run ``fn(*args, **kwargs)`` in the process' worker pool; called from one of the
+    pool's own threads, run it at once in that thread (a pool thread waiting for the
+    pool could wait for ever)."""
     global _POOL
+    if threading.current_thread().name.startswith(_PREFIX):
+        done: Future[T] = Future()
+        try:
+            done.set_result(fn(*args, **kwargs))
+        except BaseException as exc:  # delivered by .result(), as from the pool
+            done.set_exception(exc)
+        return done
     with _LOCK:
         if _POOL is None:
             _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
-                                       thread_name_prefix="reloc-worker")
+                                       thread_name_prefix=_PREFIX)
     return _POOL.submit(fn, *args, **kwargs)
