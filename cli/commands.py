@@ -11,6 +11,7 @@ import click
 from reloc.camera import PRESETS
 from reloc.cli.main import FiniteFloatRange, cli, configure_logging, human_bytes, progress_bar
 from reloc.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind
+from reloc.settings import QUERY_SETTINGS
 
 
 def verbosity_options(func):
@@ -38,43 +39,45 @@ CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YA
                "(default: SEQUENCE_DIR/camera.yaml, else the preset named by the folder).")
 
 
+def _setting_type(setting):
+    """The click type of a ``reloc.settings.Setting`` (its range included)."""
+    if setting.kind is int:
+        return click.IntRange(min=setting.low, max=setting.high)
+    return FiniteFloatRange(min=setting.low, min_open=setting.low_open, max=setting.high)
+
+
+def setting_options():
+    """click options for ``QUERY_SETTINGS`` (``--top-k``, ...), in their order."""
+    out = []
+    for name, s in QUERY_SETTINGS.items():
+        flag = "--" + name.replace("_", "-")
+        if s.kind is bool:
+            out.append(click.option(flag, is_flag=True, default=s.default, help=s.help))
+        else:
+            out.append(click.option(flag, type=_setting_type(s), default=s.default,
+                                    show_default=True, help=s.help))
+    return out
+
+
 def matching_options(func):
-    """The localization pipeline options shared by ``reloc query`` and ``reloc evaluate``."""
+    """The localization pipeline options shared by ``reloc query`` and ``reloc evaluate``:
+    ``--retrieval`` and one option per ``reloc.settings.QUERY_SETTINGS``."""
     options = [
         click.option("--retrieval", type=click.Choice(["index", "exact"]), default="index",
                      show_default=True,
                      help="Candidate retrieval: binary index or every frame in turn."),
-        click.option("--top-k", type=click.IntRange(min=1, max=100), default=5,
-                     show_default=True, help="Candidate views verified geometrically."),
-        click.option("--ratio", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
-                     default=0.8, show_default=True, help="Lowe ratio of the Hamming matching."),
-        click.option("--mutual", is_flag=True, help="Require mutual nearest neighbours."),
-        click.option("--min-matches", type=click.IntRange(min=4), default=15,
-                     show_default=True, help="Matches a candidate needs to be verified."),
-        click.option("--min-inliers", type=click.IntRange(min=4), default=50,
-                     show_default=True,
-                     help="Distinct inlier keypoints (over the local map) to accept a pose."),
-        click.option("--min-match-ratio", type=FiniteFloatRange(min=0.0, max=1.0), default=0.0,
-                     show_default=True, help="Seed paper's rule: no match below this fraction "
-                     "of matched keypoints (0=off)."),
-        click.option("--ransac-px", type=FiniteFloatRange(min=0.0, min_open=True, max=50.0),
-                     default=3.0, show_default=True,
-                     help="PnP and homography RANSAC threshold in pixels."),
+        *setting_options(),
     ]
     for opt in reversed(options):
         func = opt(func)
     return func
 
 
-def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inliers,
-                        min_match_ratio, ransac_px):
-    from reloc.localize import LocalizeConfig
+def config_from_options(retrieval, **settings):
+    """The ``LocalizeConfig`` of the ``matching_options`` values."""
+    from reloc.settings import config_from_settings
 
-    return LocalizeConfig(retrieval=retrieval, top_k=top_k, ratio=ratio, mutual=mutual,
-                          min_matches=min_matches, min_inliers=min_inliers,
-                          min_match_ratio=min_match_ratio, pnp_ransac_px=ransac_px,
-                          homography_ransac_px=ransac_px)
-
+    return config_from_settings(settings, retrieval)
 
 
 # ------------------------------------------------------------------------- build-map

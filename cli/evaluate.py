@@ -8,12 +8,11 @@ import click
 
 from reloc.cli.commands import _quiet, config_from_options, matching_options, verbosity_options
 from reloc.cli.main import FiniteFloatRange, cli, progress_bar
+from reloc.settings import QUERY_SETTINGS
 
 
 def _config_kwargs(kwargs: dict) -> dict:
-    keys = ("retrieval", "top_k", "ratio", "mutual", "min_matches", "min_inliers",
-            "min_match_ratio", "ransac_px")
-    return {k: kwargs.pop(k) for k in keys}
+    return {k: kwargs.pop(k) for k in ("retrieval", *QUERY_SETTINGS)}
 
 
 def _num(v, fmt: str, scale: float = 1.0, unit: str = "") -> str:

@@ -8,7 +8,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import click
-import numpy as np
 
 from reloc.cli.commands import _quiet, config_from_options, matching_options, verbosity_options
 from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
@@ -111,10 +110,39 @@ def format_human(d: dict) -> str:
     return "\n".join(lines)
 
 
+def _given_settings(ctx: click.Context, values: dict) -> dict:
+    """The settings options given on the command line (not left at their default)."""
+    return {k: v for k, v in values.items()
+            if ctx.get_parameter_source(k) not in (click.core.ParameterSource.DEFAULT, None)}
+
+
+def _remote_results(server: str, token_file: Path | None, settings: dict,
+                    paths, jobs: int):
+    """(path, answer dict or RelocError) from a running ``reloc serve``, in input order."""
+    from reloc.cli.serve import read_token
+    from reloc.client import ServiceClient
+    from reloc.query import map_in_order
+
+    client = ServiceClient(server, token=read_token(token_file) if token_file else None)
+
+    def one(path: Path):
+        try:
+            return path, client.localize(path, settings=settings)
+        except RelocError as exc:
+            return path, exc
+
+    return map_in_order(one, paths, jobs)
+
+
 @cli.command("query")
 @click.argument("images", nargs=-1)
-@click.option("--map", "map_path", type=click.Path(path_type=Path), required=True,
-              help="Map file built by reloc build-map.")
+@click.option("--map", "map_path", type=click.Path(path_type=Path), default=None,
+              help="Map file built by reloc build-map (required unless --server).")
+@click.option("--server", default=None, metavar="URL",
+              help="Send the images to a running reloc serve at URL instead of loading a map "
+              "(the same answers); settings options given are sent with each image.")
+@click.option("--token-file", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="With --server: file holding the service's bearer token.")
 @click.option("--from-list", type=click.Path(path_type=Path), default=None,
               help="Text file with one image path per line.")
 @click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
@@ -129,35 +157,54 @@ def format_human(d: dict) -> str:
               callback=lambda ctx, param, value: _check_draw_path(value),
               help="Write query and best view side by side with the 20 best inlier matches.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
-              help="Parallel queries (threads).")
+              help="Parallel queries (threads; with --server: requests in flight).")
 @verbosity_options
-def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutual, min_matches,
-              min_inliers, min_match_ratio, ransac_px, depth_path, groundtruth, as_json, draw,
-              jobs):
+def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval, depth_path,
+              groundtruth, as_json, draw, jobs, **settings):
     """Localize IMAGES (files, folders, or - for paths on stdin) against a map.
 
     Exit code for a single image: 0 localized, 3 no match found; 2 bad input.
     With several images: 0 when all were processed.
     """
-    from reloc.camera import resolve_camera
-    from reloc.localize import load_localizer
-    from reloc.query import QueryRunner
+    from reloc.localize import STATUS_LOCALIZED, dumps_localization
 
+    ctx = click.get_current_context()
     if not images and from_list is None:
         raise click.UsageError("give at least one IMAGE, a folder, - (stdin) or --from-list")
+    if (map_path is None) == (server is None):
+        raise click.UsageError("give --map MAP.h5 or --server URL (one of them)")
     single = len(images) == 1 and images[0] != "-" and from_list is None \
         and not Path(images[0]).is_dir()
     if (depth_path or draw) and not single:
         raise click.UsageError("--depth and --draw take a single IMAGE")
-    config = config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inliers,
-                                 min_match_ratio, ransac_px)
-    cam = resolve_camera(camera) if camera else None
-    localizer = load_localizer(map_path, config, cam)
-    runner = QueryRunner(localizer, groundtruth=groundtruth)
     paths = iter_image_paths(images, from_list)
+    runner = None
+    if server is not None:
+        local_only = {"retrieval": "--retrieval", "camera": "--camera",
+                      "depth_path": "--depth", "groundtruth": "--groundtruth", "draw": "--draw"}
+        given = [flag for name, flag in local_only.items()
+                 if ctx.get_parameter_source(name) not in (click.core.ParameterSource.DEFAULT,
+                                                           None)]
+        if given:
+            raise click.UsageError(f"{', '.join(given)} cannot be used with --server (the "
+                                   "service's map and camera are set by reloc serve)")
+        results = _remote_results(server, token_file, _given_settings(ctx, settings), paths,
+                                  jobs)
+    else:
+        if token_file is not None:
+            raise click.UsageError("--token-file goes with --server")
+        from reloc.camera import resolve_camera
+        from reloc.localize import load_localizer
+        from reloc.query import QueryRunner
+
+        config = config_from_options(retrieval, **settings)
+        cam = resolve_camera(camera) if camera else None
+        localizer = load_localizer(map_path, config, cam)
+        runner = QueryRunner(localizer, groundtruth=groundtruth)
+        results = runner.run(paths, depth_path=depth_path, jobs=jobs)
     n_done = n_localized = 0
     last = None
-    for path, result in runner.run(paths, depth_path=depth_path, jobs=jobs):
+    for path, result in results:
         n_done += 1
         if isinstance(result, RelocError):
             if single:
@@ -168,30 +215,23 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
                                        "reason": str(result)}), nl=True)
             continue
         last = result
-        n_localized += result.localized
-        d = result.to_dict()
+        d = result if isinstance(result, dict) else result.to_dict()
+        localized = d["status"] == STATUS_LOCALIZED
+        n_localized += localized
         if as_json:
-            click.echo(json.dumps(d, default=_json_default))
+            click.echo(dumps_localization(d))
         else:
             click.echo(format_human(d) + ("\n" if not single else ""))
         sys.stdout.flush()
-    if draw and last is not None:
+    if draw and last is not None and runner is not None:
         from reloc.draw import draw_matches
 
-        draw_matches(localizer, runner.last_image_path, last, draw)
+        draw_matches(runner.localizer, runner.last_image_path, last, draw)
         if not as_json:
             click.echo(f"drawing      {draw}")
     if n_done == 0:
         raise click.UsageError("no images to query")
     if single:
-        sys.exit(EXIT_OK if last is not None and last.localized else EXIT_NO_MATCH)
+        sys.exit(EXIT_OK if last is not None and localized else EXIT_NO_MATCH)
     if not as_json and not _quiet():
         click.echo(f"{n_localized}/{n_done} localized", err=True)
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)

@@ -39,12 +39,26 @@ class ImageError(RelocError):
     """An image or depth image cannot be read or does not fit the camera."""
 
 
+class ImageSizeError(ImageError):
+    """An image is readable but not of the size the camera model expects."""
+
+
 class CameraError(RelocError):
     """A camera specification is unknown or invalid."""
 
 
 class MapError(RelocError):
     """A map file is missing, unreadable, of an unsupported version or incomplete."""
+
+
+class ServiceError(RelocError):
+    """A reloc service cannot be reached or refused a request (``status``: the HTTP
+    status, None without an answer)."""
+
+    def __init__(self, message: str, where: object | None = None, hint: str | None = None,
+                 status: int | None = None):
+        super().__init__(message, where, hint)
+        self.status = status
 
 
 class EvaluationError(RelocError):

@@ -37,7 +37,7 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,7 +59,7 @@ from reloc.localize import (
     load_localizer,
 )
 from reloc.mapdb import MapData
-from reloc.query import timestamp_from_name
+from reloc.query import map_in_order, timestamp_from_name
 from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, read_file_list
 
 logger = logging.getLogger(__name__)
@@ -453,28 +453,6 @@ def summarize_records(queries: list[QueryRecord],
     )
 
 
-def _in_order(fn: Callable[[Any], QueryRecord], items: list, jobs: int
-              ) -> Iterator[QueryRecord]:
-    """fn over items, in order; with jobs > 1 in a thread pool (a bounded window of
-    queued items, so that a consumer that stops early, e.g. Ctrl-C, waits for little)."""
-    if jobs <= 1:
-        yield from map(fn, items)
-        return
-    from concurrent.futures import ThreadPoolExecutor
-
-    pool = ThreadPoolExecutor(max_workers=jobs)
-    try:
-        window: list = []
-        for item in items:
-            window.append(pool.submit(fn, item))
-            if len(window) >= 2 * jobs:
-                yield window.pop(0).result()
-        for fut in window:
-            yield fut.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
 def map_info(data: MapData) -> dict[str, Any]:
     """A short JSON-ready description of the map (for summary.json)."""
     counts = np.diff(data.feature_offsets)
@@ -569,7 +547,7 @@ def evaluate(
         assert neg_root is not None
         return _run_negative(localizer, item, neg_root)
 
-    records = list((progress or (lambda it: it))(_in_order(run, tasks, jobs)))
+    records = list((progress or (lambda it: it))(map_in_order(run, tasks, jobs)))
     queries = records[:len(frames)]
     negatives = records[len(frames):]
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from reloc.errors import ImageError
+from reloc.errors import ImageError, ImageSizeError
 
 logger = logging.getLogger(__name__)
 
@@ -29,7 +29,10 @@ logger = logging.getLogger(__name__)
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm"})
 
 
-def _read_bytes(path: Path) -> np.ndarray:
+def read_image_bytes(path: str | Path) -> bytes:
+    """The bytes of an image file, with ``ImageError`` for a missing, unreadable or empty
+    file (what ``reloc query --server`` sends)."""
+    path = Path(path)
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -41,7 +44,11 @@ def _read_bytes(path: Path) -> np.ndarray:
                          where=path) from None
     if not data:
         raise ImageError("empty file (0 bytes)", where=path)
-    return np.frombuffer(data, dtype=np.uint8)
+    return data
+
+
+def _read_bytes(path: Path) -> np.ndarray:
+    return np.frombuffer(read_image_bytes(path), dtype=np.uint8)
 
 
 MAX_PIXELS = 1 << 26  # 67 Mpx: far beyond any camera here; guards against decompression bombs
@@ -120,11 +127,22 @@ def _decode(buf: np.ndarray, flags: int, path: Path, what: str = "image") -> np.
 def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """Read an image file as uint8 grayscale (H, W).
 
-    expected_size: (width, height) the camera model needs; a mismatch is an error.
-    16-bit colour images are scaled to 8 bits.
+    expected_size: (width, height) the camera model needs; a mismatch is an error
+    (``ImageSizeError``). 16-bit colour images are scaled to 8 bits.
     """
     path = Path(path)
-    img = _decode(_read_bytes(path), cv2.IMREAD_UNCHANGED, path)
+    return decode_gray(_read_bytes(path), expected_size, where=path)
+
+
+def decode_gray(data: bytes | np.ndarray, expected_size: tuple[int, int] | None = None,
+                where: str | Path = "") -> np.ndarray:
+    """An encoded image (PNG, JPEG, ... bytes) as uint8 grayscale (H, W), as ``read_gray``
+    reads a file; ``where`` names it in errors."""
+    if not len(data):
+        raise ImageError("empty image (0 bytes)", where=where or None)
+    path = Path(where) if where else Path("<image>")
+    buf = data if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
+    img = _decode(buf, cv2.IMREAD_UNCHANGED, path)
     if img.dtype == np.uint16:
         img = (img / 257.0).round().astype(np.uint8)
     elif img.dtype != np.uint8:
@@ -208,7 +226,7 @@ def _check_size(img: np.ndarray, expected_size: tuple[int, int] | None, path: Pa
         return
     w, h = expected_size
     if img.shape[1] != w or img.shape[0] != h:
-        raise ImageError(
+        raise ImageSizeError(
             f"image is {img.shape[1]}x{img.shape[0]}, the camera model expects {w}x{h}",
             where=path, hint="pass --camera with the model of the camera that took it",
         )

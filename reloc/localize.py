@@ -25,6 +25,8 @@ too small a fraction of the query's keypoints found a match in the best view.
 
 from __future__ import annotations
 
+import copy
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -209,6 +211,25 @@ class Localization:
             "timings_ms": self.timings_ms,
         }
 
+    def to_json(self) -> str:
+        """``to_dict`` as one line of JSON (``dumps_localization``)."""
+        return dumps_localization(self.to_dict())
+
+
+def _json_value(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def dumps_localization(d: dict[str, Any]) -> str:
+    """One line of JSON for a ``Localization.to_dict()``: what ``reloc query --json``
+    prints and what ``reloc serve`` answers, so the two are the same bytes (numpy values
+    as plain numbers and lists)."""
+    return json.dumps(d, default=_json_value)
+
 
 @dataclass
 class _Verified:
@@ -244,6 +265,16 @@ class Localizer:
         self.config = config or LocalizeConfig()
         self.camera = camera or data.camera
         self.retriever = Retriever(data, self.config.retrieval)
+
+    def with_config(self, config: LocalizeConfig) -> Localizer:
+        """A Localizer with other settings sharing this one's map and retrieval index
+        (cheap: for settings chosen per query). The retrieval mode must be the same."""
+        if config.retrieval != self.config.retrieval:
+            raise ValueError("with_config cannot change the retrieval mode (it needs "
+                             "another index)")
+        other = copy.copy(self)
+        other.config = config
+        return other
 
     def frame_info(self, f: int) -> dict[str, Any]:
         fr = self.data.frames

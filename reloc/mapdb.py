@@ -610,8 +610,13 @@ def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> Ma
 
 
 def map_summary(path: str | Path) -> dict[str, Any]:
-    """A JSON-ready description of a map (for ``reloc info``)."""
-    data = read_map(path, load_index=True)
+    """A JSON-ready description of a map file (``reloc info --json``; ``describe_map``)."""
+    return describe_map(read_map(path, load_index=True), path)
+
+
+def describe_map(data: MapData, path: str | Path) -> dict[str, Any]:
+    """A JSON-ready description of a loaded map read from ``path`` (``reloc info --json``,
+    ``reloc serve``'s ``GET /v1/map``)."""
     counts = np.diff(data.feature_offsets)
     return {
         "path": str(path),

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -13,6 +14,9 @@ from reloc.errors import RelocError
 from reloc.images import read_depth, read_gray
 from reloc.localize import Localization, Localizer, QueryInput
 from reloc.tum import interpolate_poses, read_trajectory
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 _STAMP = re.compile(r"(\d+\.\d+)")
 
@@ -57,21 +61,24 @@ class QueryRunner:
             jobs: int = 1) -> Iterator[tuple[Path, Localization | RelocError]]:
         """Results in input order; with jobs > 1 queries run in a thread pool
         (OpenCV and faiss release the GIL)."""
-        if jobs <= 1:
-            for p in paths:
-                yield p, self.one(p, depth_path)
-            return
-        pool = ThreadPoolExecutor(max_workers=jobs)
-        try:
-            window: list = []
-            for p in paths:
-                window.append((p, pool.submit(self.one, p, depth_path)))
-                if len(window) >= 2 * jobs:
-                    q, fut = window.pop(0)
-                    yield q, fut.result()
-            for q, fut in window:
-                yield q, fut.result()
-        finally:
-            # on Ctrl-C (or a consumer that stops early) queued queries are dropped;
-            # only the ones already running are waited for
-            pool.shutdown(wait=True, cancel_futures=True)
+        return map_in_order(lambda p: (p, self.one(p, depth_path)), paths, jobs)
+
+
+def map_in_order(fn: Callable[[T], R], items: Iterable[T], jobs: int = 1) -> Iterator[R]:
+    """``fn`` over ``items``, results in input order; with jobs > 1 in a thread pool with
+    a bounded window of queued items (2 * jobs), so that a consumer that stops early
+    (Ctrl-C, a closed pipe) drops the queued ones and waits only for those running."""
+    if jobs <= 1:
+        yield from map(fn, items)
+        return
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
+        window: list = []
+        for item in items:
+            window.append(pool.submit(fn, item))
+            if len(window) >= 2 * jobs:
+                yield window.pop(0).result()
+        for fut in window:
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
