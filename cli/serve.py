@@ -38,12 +38,15 @@ def read_token(path: Path) -> str:
 
 
 def _require_serve_extra() -> None:
-    for module in ("fastapi", "uvicorn", "multipart"):
-        try:
-            __import__(module)
-        except ImportError:
-            raise RelocError(f"reloc serve needs the 'serve' extra ({module} is not installed)",
-                             hint=SERVE_EXTRA_HINT) from None
+    """RelocError naming the extra unless fastapi, uvicorn and python-multipart are there
+    (looked up, not imported: that happens when the server starts)."""
+    from importlib.util import find_spec
+
+    for modules, package in ((("fastapi",), "fastapi"), (("uvicorn",), "uvicorn"),
+                             (("python_multipart", "multipart"), "python-multipart")):
+        if not any(find_spec(m) for m in modules):
+            raise RelocError(f"reloc serve needs the 'serve' extra ({package} is not "
+                             "installed)", hint=SERVE_EXTRA_HINT)
 
 
 def _access_log(enabled: bool) -> None:
