@@ -171,8 +171,10 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
     ctx = click.get_current_context()
     if not images and from_list is None:
         raise click.UsageError("give at least one IMAGE, a folder, - (stdin) or --from-list")
-    if (map_path is None) == (server is None):
-        raise click.UsageError("give --map MAP.h5 or --server URL (one of them)")
+    if map_path is None and server is None:
+        raise click.UsageError("Missing option '--map' (or --server URL).")
+    if map_path is not None and server is not None:
+        raise click.UsageError("--map and --server exclude each other")
     single = len(images) == 1 and images[0] != "-" and from_list is None \
         and not Path(images[0]).is_dir()
     if (depth_path or draw) and not single:

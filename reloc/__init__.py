@@ -27,11 +27,13 @@ from reloc.errors import (
     MapError,
     RelocError,
     SequenceError,
+    ServiceError,
 )
 
 if TYPE_CHECKING:
     from reloc.build import BuildReport, build_map
     from reloc.camera import Camera
+    from reloc.client import ServiceClient
     from reloc.evaluation import EvaluationResult, evaluate
     from reloc.features import OrbConfig
     from reloc.localize import (
@@ -51,6 +53,7 @@ _LAZY = {
     "Localization": "reloc.localize",
     "evaluate": "reloc.evaluation", "EvaluationResult": "reloc.evaluation",
     "OrbConfig": "reloc.features", "Camera": "reloc.camera",
+    "ServiceClient": "reloc.client",
 }
 
 
@@ -79,6 +82,7 @@ __all__ = [
     "EvaluationResult",
     "OrbConfig",
     "Camera",
+    "ServiceClient",
     "RelocError",
     "FormatError",
     "SequenceError",
@@ -86,4 +90,5 @@ __all__ = [
     "CameraError",
     "MapError",
     "EvaluationError",
+    "ServiceError",
 ]

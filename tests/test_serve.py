@@ -427,3 +427,16 @@ def test_settings_defaults_are_localize_config_defaults():
     for name, s in QUERY_SETTINGS.items():
         field = "pnp_ransac_px" if name == "ransac_px" else name
         assert getattr(config, field) == s.default, name
+
+
+def test_serve_without_the_extra_names_it(tmp_path, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "fastapi" else real(name, *a))
+    res = run_cli("serve", "--map", tmp_path / "m.h5")
+    assert res.exit_code == 2
+    lines = stderr_of(res).strip().splitlines()
+    assert lines == ["reloc: error: reloc serve needs the 'serve' extra (fastapi is not "
+                     'installed) (pip install "reloc[serve]")']
