@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import logging
 import sys
@@ -107,6 +108,8 @@ def serve_cmd(map_path, host, port, workers, queue, max_body_mb, timeout_s, toke
     _require_serve_extra()
     token = read_token(token_file) if token_file is not None else None
     config = config_from_options(retrieval, **settings)  # checked before the server starts
+    if workers > 1:  # requests run side by side: one thread each (the same answers)
+        config = dataclasses.replace(config, threads=1)
     from reloc.camera import resolve_camera
     from reloc.localize import load_localizer
     from reloc.serve import ServeConfig, run_server

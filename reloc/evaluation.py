@@ -563,12 +563,14 @@ def evaluate(
     tasks: list[tuple[str, Any]] = [("query", f) for f in frames]
     tasks += [("negative", p) for p in (neg_paths or [])]
 
+    worker = localizer.for_parallel_queries(jobs)
+
     def run(task: tuple[str, Any]) -> QueryRecord:
         kind, item = task
         if kind == "query":
-            return _run_query(localizer, seq.root, item)
+            return _run_query(worker, seq.root, item)
         assert neg_root is not None
-        return _run_negative(localizer, item, neg_root)
+        return _run_negative(worker, item, neg_root)
 
     records = list((progress or (lambda it: it))(map_in_order(run, tasks, jobs)))
     queries = records[:len(frames)]

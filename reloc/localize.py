@@ -28,6 +28,7 @@ too small a fraction of the query's keypoints found a match in the best view.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import logging
 import time
@@ -283,6 +284,13 @@ class Localizer:
         other = copy.copy(self)
         other.config = config
         return other
+
+    def for_parallel_queries(self, jobs: int) -> Localizer:
+        """This Localizer, or with ``jobs > 1`` queries running side by side, one that
+        uses one thread per query (``LocalizeConfig.threads``; the same answers)."""
+        if jobs <= 1 or self.config.threads == 1:
+            return self
+        return self.with_config(dataclasses.replace(self.config, threads=1))
 
     def frame_info(self, f: int) -> dict[str, Any]:
         fr = self.data.frames

@@ -49,19 +49,22 @@ class QueryRunner:
         return QueryInput(image=image, name=str(path), timestamp_s=stamp, depth_raw=depth,
                           gt_t_world_cam=gt)
 
-    def one(self, path: Path, depth_path: Path | None = None) -> Localization | RelocError:
+    def one(self, path: Path, depth_path: Path | None = None,
+            localizer: Localizer | None = None) -> Localization | RelocError:
+        """One image with ``localizer`` (default: the runner's)."""
         try:
             q = self.make_input(path, depth_path)
         except RelocError as exc:
             return exc
         self.last_image_path = path
-        return self.localizer.localize(q)
+        return (localizer or self.localizer).localize(q)
 
     def run(self, paths: Iterable[Path], depth_path: Path | None = None,
             jobs: int = 1) -> Iterator[tuple[Path, Localization | RelocError]]:
         """Results in input order; with jobs > 1 queries run in a thread pool
         (OpenCV and faiss release the GIL)."""
-        return map_in_order(lambda p: (p, self.one(p, depth_path)), paths, jobs)
+        loc = self.localizer.for_parallel_queries(jobs)  # one thread each side by side
+        return map_in_order(lambda p: (p, self.one(p, depth_path, loc)), paths, jobs)
 
 
 def map_in_order(fn: Callable[[T], R], items: Iterable[T], jobs: int = 1) -> Iterator[R]:

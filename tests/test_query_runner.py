@@ -19,6 +19,9 @@ class _SlowLocalizer:
         self.camera = SimpleNamespace(width=8, height=6)
         self.data = SimpleNamespace(max_dt_s=0.02)
 
+    def for_parallel_queries(self, jobs):
+        return self
+
     def localize(self, q):
         with self.lock:
             self.calls += 1
