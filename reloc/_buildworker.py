@@ -24,7 +24,7 @@ import numpy as np
 from reloc.camera import Camera
 from reloc.features import OrbConfig, extract
 from reloc.geometry import camera_to_world
-from reloc.images import read_depth, read_gray, sample_depth_m
+from reloc.images import read_gray, read_registered_depth, sample_depth_m
 
 
 class FrameArrays(NamedTuple):
@@ -56,7 +56,7 @@ def frame_arrays(
     """
     size = (camera.width, camera.height)
     gray = read_gray(root / spec.rgb, expected_size=size)
-    depth_raw = read_depth(root / spec.depth, expected_size=size)
+    depth_raw = read_registered_depth(root / spec.depth, camera)
     keypoints, descriptors = extract(gray, orb)
     undist = camera.undistort_points(keypoints[:, :2]).astype(np.float32)
     depth_m = sample_depth_m(depth_raw, keypoints[:, :2], camera.depth_scale)

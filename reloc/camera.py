@@ -1,21 +1,17 @@
 """Camera models: pinhole intrinsics plus OpenCV radial-tangential distortion.
 
-Conventions
------------
-* Pixel coordinates follow OpenCV: (0, 0) is the centre of the top-left pixel,
-  x grows to the right, y downwards.
-* The camera frame is OpenCV's: x right, y down, z forward (optical axis).
-* ``dist`` holds OpenCV's 5-parameter model in OpenCV order (k1, k2, p1, p2, k3).
-* TUM depth images are registered to the *raw* (distorted) colour image, so
-  depth is looked up at the raw keypoint pixel while every geometric step uses
-  the undistorted coordinates (``Camera.undistort_points``).
+Conventions: pixels as in OpenCV ((0, 0) is the centre of the top-left pixel, x right,
+y down); the camera frame is OpenCV's (x right, y down, z forward); ``dist`` is
+OpenCV's (k1, k2, p1, p2, k3). TUM depth is registered to the *raw* (distorted) colour
+image: depth is read at the raw keypoint pixel, geometry uses undistorted coordinates.
+Unregistered depth (7-Scenes, ScanNet) has a ``DepthCamera`` (intrinsics, size,
+``T_color_depth``), warped into the raw colour image by ``Camera.register_depth``.
 
-Presets ``fr1``, ``fr2`` and ``fr3`` carry the intrinsics TUM publishes for its
-three Kinects (fr3 images are already undistorted, so its distortion is zero).
-``resolve_camera`` picks one from a ``rgbd_dataset_freiburgN_*`` folder name, a
-``camera.yaml`` inside the sequence folder, or an explicit ``--camera`` value.
-Camera files (ORB-SLAM2, ORB-SLAM3 or OpenCV calibration layout) are read with
-``cv2.FileStorage``; ``parse_camera_yaml`` lists the keys.
+Presets: ``fr1``..``fr3`` (TUM's published Kinect intrinsics) and ``7scenes`` (the
+calibration the DSAC*/ACE 7-Scenes scripts use). ``resolve_camera``: ``--camera``,
+else ``camera.yaml`` in the folder, else the folder layout's camera, else the
+``freiburgN`` preset of the folder name. Camera files (ORB-SLAM2/3 or OpenCV layout,
+optional ``Depth.*`` keys) are read with ``cv2.FileStorage``; see ``parse_camera_yaml``.
 """
 
 from __future__ import annotations
@@ -36,6 +32,57 @@ from reloc.errors import CameraError, FormatError
 logger = logging.getLogger(__name__)
 
 DEFAULT_DEPTH_SCALE = 5000.0  # TUM: depth PNG value per metre
+IDENTITY_4X4 = (1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class DepthCamera:
+    """The depth sensor of a camera whose depth images are not registered to colour.
+
+    fx fy cx cy: pinhole intrinsics of the depth images (pixels, no distortion);
+    width, height: their size; T_color_depth: 4x4 row-major (16 values), metres,
+    X_color = T_color_depth @ X_depth.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int = 640
+    height: int = 480
+    T_color_depth: tuple[float, ...] = IDENTITY_4X4
+
+    def __post_init__(self) -> None:
+        from reloc.geometry import rigidity_problem
+
+        if not all(math.isfinite(float(v)) for v in (self.fx, self.fy, self.cx, self.cy)):
+            raise CameraError("depth camera has a non-finite parameter")
+        if self.fx <= 0 or self.fy <= 0 or self.width <= 0 or self.height <= 0:
+            raise CameraError("depth camera: focal lengths and size must be > 0")
+        if len(self.T_color_depth) != 16:
+            raise CameraError("depth camera: T_color_depth needs 16 values (4x4)")
+        problem = rigidity_problem(np.asarray(self.T_color_depth, np.float64))
+        if problem:
+            raise CameraError(f"depth camera: T_color_depth {problem[0]}")
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def T_color_depth_4x4(self) -> np.ndarray:
+        return np.asarray(self.T_color_depth, np.float64).reshape(4, 4)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["T_color_depth"] = list(self.T_color_depth)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DepthCamera:
+        return cls(fx=float(d["fx"]), fy=float(d["fy"]), cx=float(d["cx"]), cy=float(d["cy"]),
+                   width=int(d["width"]), height=int(d["height"]),
+                   T_color_depth=tuple(float(v) for v in d["T_color_depth"]))
 
 
 @dataclass(frozen=True)
@@ -55,6 +102,8 @@ class Camera:
     height: int = 480
     depth_scale: float = DEFAULT_DEPTH_SCALE
     name: str = "custom"
+    depth_camera: DepthCamera | None = None  # None: depth registered to the raw colour image
+    depth_invalid: int = 0  # a depth value meaning no reading besides 0 (7-Scenes: 65535)
 
     def __post_init__(self) -> None:
         values = [self.fx, self.fy, self.cx, self.cy, *self.dist, self.depth_scale]
@@ -68,6 +117,61 @@ class Camera:
             raise CameraError(f"camera '{self.name}': depth scale must be > 0")
         if len(self.dist) != 5:
             raise CameraError(f"camera '{self.name}': distortion needs 5 values (k1 k2 p1 p2 k3)")
+        if not 0 <= self.depth_invalid <= 65535:
+            raise CameraError(f"camera '{self.name}': depth_invalid must lie in 0..65535")
+
+    @property
+    def depth_size(self) -> tuple[int, int]:
+        """(width, height) of the depth images as stored."""
+        d = self.depth_camera
+        return (self.width, self.height) if d is None else (d.width, d.height)
+
+    @property
+    def depth_is_registered(self) -> bool:
+        """True when depth images need no warp: no depth camera, or one equal to the
+        colour camera (same K and size, identity extrinsic) and no distortion."""
+        d = self.depth_camera
+        return d is None or (
+            (d.fx, d.fy, d.cx, d.cy, d.width, d.height)
+            == (self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+            and d.T_color_depth == IDENTITY_4X4 and not self.is_distorted)
+
+    def register_depth(self, depth_raw: np.ndarray) -> np.ndarray:
+        """A depth image as stored (uint16, ``depth_size``) -> uint16 (height, width)
+        registered to the raw colour image, same units, 0 = no reading.
+
+        ``depth_invalid`` values become 0. With a ``depth_camera`` each valid depth pixel
+        is back-projected with its intrinsics, moved by ``T_color_depth`` into the
+        colour frame, projected (and distorted) into the colour image and splatted to the
+        nearest pixel (a k x k block when the colour image is k times finer); where
+        several land, the nearest to the camera wins (z-buffer).
+        """
+        raw = np.asarray(depth_raw)
+        if self.depth_invalid:
+            raw = np.where(raw == self.depth_invalid, 0, raw).astype(np.uint16)
+        if self.depth_is_registered:
+            return raw
+        d = self.depth_camera
+        assert d is not None
+        v, u = np.nonzero(raw)
+        z = raw[v, u].astype(np.float64) / self.depth_scale
+        pts = np.stack([(u - d.cx) / d.fx * z, (v - d.cy) / d.fy * z, z], axis=1)
+        T = d.T_color_depth_4x4
+        pts = pts @ T[:3, :3].T + T[:3, 3]
+        pts = pts[pts[:, 2] > 1e-6]
+        uv = self.distort_points(self.project(pts))
+        col, row = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        k = math.ceil(max(self.fx / d.fx, self.fy / d.fy) - 1e-9)
+        k += 1 - k % 2  # odd, >= 1
+        zbuf = np.full(self.width * self.height, np.inf)
+        for dr in range(-(k // 2), k // 2 + 1):
+            for dc in range(-(k // 2), k // 2 + 1):
+                r, c = row + dr, col + dc
+                ok = (r >= 0) & (r < self.height) & (c >= 0) & (c < self.width)
+                np.minimum.at(zbuf, r[ok] * self.width + c[ok], pts[ok, 2])
+        units = np.rint(zbuf * self.depth_scale)
+        out = np.where(np.isfinite(units) & (units < 65536), units, 0)
+        return out.astype(np.uint16).reshape(self.height, self.width)
 
     @property
     def K(self) -> np.ndarray:
@@ -126,6 +230,10 @@ class Camera:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["dist"] = list(self.dist)
+        if self.depth_camera is None:  # maps of cameras with registered depth stay as before
+            del d["depth_camera"], d["depth_invalid"]
+        else:
+            d["depth_camera"] = self.depth_camera.to_dict()
         return d
 
     @classmethod
@@ -141,6 +249,9 @@ class Camera:
                 height=int(d["height"]),
                 depth_scale=float(d["depth_scale"]),
                 name=str(d.get("name", "custom")),
+                depth_camera=(DepthCamera.from_dict(d["depth_camera"])
+                              if d.get("depth_camera") else None),
+                depth_invalid=int(d.get("depth_invalid", 0)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CameraError(f"incomplete camera description: {exc}") from exc
@@ -155,6 +266,20 @@ PRESETS: dict[str, Camera] = {
     # fr3 images are published undistorted.
     "fr3": Camera(535.4, 539.2, 320.1, 247.6, (0.0, 0.0, 0.0, 0.0, 0.0),
                   640, 480, DEFAULT_DEPTH_SCALE, "fr3"),
+    # 7-Scenes Kinect as the DSAC*/ACE setup_7scenes.py scripts model it: colour f = 525,
+    # depth f = 585 (the dataset page), principal points at the image centre, no
+    # distortion, depth -> colour from the LIRIS Kinect calibration; mm, 65535 = none.
+    "7scenes": Camera(525.0, 525.0, 320.0, 240.0, (0.0, 0.0, 0.0, 0.0, 0.0), 640, 480,
+                      1000.0, "7scenes",
+                      depth_camera=DepthCamera(585.0, 585.0, 320.0, 240.0, 640, 480, (
+                          9.9996518012567637e-01, 2.6765126468950343e-03,
+                          -7.9041012313000904e-03, -2.5558943178152542e-02,
+                          -2.7409311281316700e-03, 9.9996302803027592e-01,
+                          -8.1504520778013286e-03, 1.0109636268061706e-04,
+                          7.8819942130445332e-03, 8.1718328771890631e-03,
+                          9.9993554558014031e-01, 2.0318321729487039e-03,
+                          0.0, 0.0, 0.0, 1.0)),
+                      depth_invalid=65535),
 }
 
 # -------------------------------------------------------------------------- camera files
@@ -430,6 +555,46 @@ def _opencv_values(doc: _CameraFile) -> dict[str, Any]:
     return values
 
 
+_DEPTH_KEYS = ("Depth.fx", "Depth.fy", "Depth.cx", "Depth.cy")
+
+
+def _depth_values(doc: _CameraFile, width: int, height: int) -> dict[str, Any]:
+    """The optional ``Depth.*`` keys: a depth sensor not registered to the colour camera."""
+    out: dict[str, Any] = {"depth_invalid": 0, "depth_camera": None}
+    if "Depth.invalid" in doc.keys:
+        out["depth_invalid"] = _integer(doc, "Depth.invalid", "Depth.invalid", 0)
+        if not 0 <= out["depth_invalid"] <= 65535:
+            raise FormatError("Depth.invalid must lie in 0..65535",
+                              where=doc.where("Depth.invalid"))
+    given = [k for k in _DEPTH_KEYS if k in doc.keys]
+    others = [k for k in ("Depth.width", "Depth.height", "Depth.T_color_depth") if k in doc.keys]
+    if not given:
+        if others:
+            raise FormatError(f"{others[0]} without Depth.fx, fy, cx, cy",
+                              where=doc.where(others[0]), hint="give the depth intrinsics too")
+        return out
+    missing = [k for k in _DEPTH_KEYS if k not in doc.keys]
+    if missing:
+        raise FormatError("missing " + ", ".join(missing), where=doc.where(given[0]),
+                          hint="the depth intrinsics need Depth.fx, fy, cx and cy")
+    T = IDENTITY_4X4
+    if "Depth.T_color_depth" in doc.keys:
+        M = doc.matrix("Depth.T_color_depth")
+        if M.shape != (4, 4):
+            raise FormatError(f"Depth.T_color_depth is {M.shape[0]}x{M.shape[1]}, expected 4x4",
+                              where=doc.where("Depth.T_color_depth"))
+        T = tuple(float(v) for v in M.ravel())
+    try:
+        out["depth_camera"] = DepthCamera(
+            *(float(doc.number(k)) for k in _DEPTH_KEYS),  # type: ignore[arg-type]
+            width=_integer(doc, "Depth.width", "Depth.width/height", width),
+            height=_integer(doc, "Depth.height", "Depth.width/height", height),
+            T_color_depth=T)
+    except CameraError as exc:
+        raise FormatError(exc.message, where=doc.where(given[0])) from None
+    return out
+
+
 def parse_camera_yaml(text: str, source: str = "<camera yaml>") -> Camera:
     """Parse a camera file with ``cv2.FileStorage``; three layouts are accepted.
 
@@ -442,6 +607,12 @@ def parse_camera_yaml(text: str, source: str = "<camera yaml>") -> Camera:
       ``!!opencv-matrix``), ``distortion_coefficients`` (1xN or Nx1, N = 4, 5, 8,
       12, 14; terms after k3 must be 0), ``image_width``, ``image_height``.
 
+    Depth not registered to colour (any layout): ``Depth.fx``, ``Depth.fy``,
+    ``Depth.cx``, ``Depth.cy`` (all or none), ``Depth.width``, ``Depth.height``
+    (default: the colour size), ``Depth.T_color_depth`` (4x4 ``!!opencv-matrix``,
+    depth -> colour, metres; default identity); ``Depth.invalid``: a depth value
+    meaning no reading besides 0 (7-Scenes: 65535).
+
     Other keys are ignored. Distortion defaults to 0, size to 640x480 and the depth
     scale to 5000. The ``%YAML:1.0`` header is optional. Every problem raises
     ``FormatError`` or ``CameraError`` naming the file (and line, where known).
@@ -449,12 +620,14 @@ def parse_camera_yaml(text: str, source: str = "<camera yaml>") -> Camera:
     doc = _CameraFile(text, source)
     opencv = "camera_matrix" in doc.keys or "distortion_coefficients" in doc.keys
     values = _opencv_values(doc) if opencv else _orbslam_values(doc)
+    values.update(_depth_values(doc, values["width"], values["height"]))
     try:
         return Camera(
             fx=float(values["fx"]), fy=float(values["fy"]), cx=float(values["cx"]),
             cy=float(values["cy"]), dist=values["dist"], width=values["width"],
             height=values["height"], depth_scale=_depth_scale(doc),
             name=Path(source).stem if source != "<camera yaml>" else "yaml",
+            depth_camera=values["depth_camera"], depth_invalid=values["depth_invalid"],
         )
     except CameraError as exc:
         raise FormatError(exc.message, where=source) from None
@@ -478,6 +651,7 @@ def load_camera_yaml(path: str | Path) -> Camera:
 
 
 _FREIBURG = re.compile(r"freiburg([123])")
+_HINT_SPEC = "use " + ", ".join(PRESETS) + " or the path of a camera YAML file"
 
 
 def preset_for_folder(folder: str | Path) -> str | None:
@@ -486,11 +660,14 @@ def preset_for_folder(folder: str | Path) -> str | None:
     return f"fr{m.group(1)}" if m else None
 
 
-def resolve_camera(spec: str | Camera | None, sequence_dir: str | Path | None = None) -> Camera:
+def resolve_camera(spec: str | Camera | None, sequence_dir: str | Path | None = None,
+                   layout_camera: Camera | None = None) -> Camera:
     """Find the camera for a sequence.
 
     Order: an explicit ``spec`` (preset name or YAML path), then
-    ``SEQUENCE_DIR/camera.yaml``, then the ``freiburgN`` preset named by the folder.
+    ``SEQUENCE_DIR/camera.yaml``, then ``layout_camera`` (the camera a folder layout
+    implies: 7-Scenes' preset, ScanNet's intrinsic files), then the ``freiburgN``
+    preset named by the folder.
     """
     if isinstance(spec, Camera):
         return spec
@@ -502,22 +679,25 @@ def resolve_camera(spec: str | Camera | None, sequence_dir: str | Path | None = 
             return load_camera_yaml(spec)
         if path.is_dir():
             raise CameraError("is a folder, expected a camera YAML file", where=path,
-                              hint="use fr1, fr2, fr3 or the path of a camera YAML file")
+                              hint=_HINT_SPEC)
         if path.suffix.lower() in (".yaml", ".yml") or len(path.parts) > 1:
             raise CameraError("camera file not found", where=path,
-                              hint="use fr1, fr2, fr3 or the path of a camera YAML file")
+                              hint=_HINT_SPEC)
         raise CameraError(
             f"unknown camera {spec!r}", where="--camera",
-            hint="use fr1, fr2, fr3 or the path of a camera YAML file",
+            hint=_HINT_SPEC,
         )
     if sequence_dir is not None:
         yaml_path = Path(sequence_dir) / "camera.yaml"
         if yaml_path.is_file():
             return load_camera_yaml(yaml_path)
+    if layout_camera is not None:
+        return layout_camera
+    if sequence_dir is not None:
         preset = preset_for_folder(sequence_dir)
         if preset:
             return PRESETS[preset]
     raise CameraError(
         "cannot tell which camera took this sequence", where=sequence_dir,
-        hint="pass --camera fr1|fr2|fr3|FILE.yaml",
+        hint="pass --camera " + "|".join(PRESETS) + "|FILE.yaml",
     )

@@ -122,6 +122,36 @@ def axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
     return axis, float(np.degrees(angle))
 
 
+RIGID_TOL = 1e-3  # |R^T R - I| and |det R - 1| above this: not a rotation
+
+
+def rigidity_problem(T: np.ndarray, tol: float = RIGID_TOL) -> tuple[str, int] | None:
+    """Why a 4x4 matrix is not a rigid transform (rotation + translation), with the
+    0-based row to blame; None when it is one (R orthonormal and det R = +1 within
+    ``tol``, last row 0 0 0 1 within 1e-6)."""
+    M = np.asarray(T, dtype=np.float64).reshape(4, 4)
+    if not np.isfinite(M).all():
+        row = int(np.flatnonzero(~np.isfinite(M).all(axis=1))[0])
+        return "holds a non-finite value", row
+    if np.abs(M[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6:
+        return f"last row is {' '.join(f'{v:g}' for v in M[3])}, expected 0 0 0 1", 3
+    R = M[:3, :3]
+    off = float(np.abs(R.T @ R - np.eye(3)).max())
+    if off > tol:
+        return (f"rotation is not orthonormal (max |R^T R - I| = {off:.3g} > {tol:g}); "
+                "is it a camera-to-world pose in metres?"), 0
+    det = float(np.linalg.det(R))
+    if abs(det - 1.0) > tol:
+        return f"rotation has determinant {det:.4g}, expected +1 (a reflection)", 0
+    return None
+
+
+def matrix_to_pose_tum(T_world_cam_4x4: np.ndarray) -> np.ndarray:
+    """4x4 T_world_cam -> (7,) tx ty tz qx qy qz qw (TUM order, qw >= 0)."""
+    M = np.asarray(T_world_cam_4x4, dtype=np.float64).reshape(4, 4)
+    return np.concatenate([M[:3, 3], matrix_to_quat_xyzw(M[:3, :3])])
+
+
 def pose_tum_to_matrix(t_world_cam: np.ndarray) -> np.ndarray:
     """(7,) tx ty tz qx qy qz qw -> 4x4 T_world_cam."""
     p = np.asarray(t_world_cam, dtype=np.float64)

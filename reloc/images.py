@@ -3,6 +3,7 @@
 Colour images are read as 8-bit grayscale (ORB works on intensity). Depth
 images must be single-channel 16-bit PNGs (TUM: 5000 units per metre, 0 = no
 reading); ``depth_to_m`` converts them to float32 metres with NaN for no reading.
+``read_registered_depth`` reads one as its camera registers it to the colour image.
 ``IMAGE_SUFFIXES`` are the file suffixes taken as images when a folder is listed.
 """
 
@@ -17,11 +18,15 @@ import threading
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from reloc.errors import ImageError
+
+if TYPE_CHECKING:
+    from reloc.camera import Camera
 
 logger = logging.getLogger(__name__)
 
@@ -162,6 +167,13 @@ def read_depth(path: str | Path, expected_size: tuple[int, int] | None = None) -
                          hint="TUM depth PNGs are 16-bit, 5000 units per metre")
     _check_size(img, expected_size, path)
     return img
+
+
+def read_registered_depth(path: str | Path, camera: Camera) -> np.ndarray:
+    """Read a depth image of ``camera`` (checked against its ``depth_size``) and return it
+    registered to the raw colour image: uint16 (height, width), 0 = no reading
+    (``Camera.register_depth``)."""
+    return camera.register_depth(read_depth(path, expected_size=camera.depth_size))
 
 
 def depth_to_m(depth_raw: np.ndarray, depth_scale: float) -> np.ndarray:

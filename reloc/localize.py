@@ -537,7 +537,7 @@ def localize_image(image: str | Path | np.ndarray, localizer: Localizer | str | 
     (``status`` "localized" or "no_match", ``t_world_cam`` tx ty tz qx qy qz qw).
     """
     from reloc.features import to_gray
-    from reloc.images import read_depth, read_gray
+    from reloc.images import read_gray, read_registered_depth
     from reloc.query import timestamp_from_name
 
     if not isinstance(localizer, Localizer):
@@ -551,6 +551,7 @@ def localize_image(image: str | Path | np.ndarray, localizer: Localizer | str | 
         gray = read_gray(image, expected_size=size)
     else:
         gray = to_gray(np.asarray(image))
-    depth_raw = read_depth(depth, expected_size=size) if depth is not None else None
+    depth_raw = (read_registered_depth(depth, localizer.camera) if depth is not None
+                 else None)
     return localizer.localize(QueryInput(gray, name=name, timestamp_s=stamp, depth_raw=depth_raw,
                                          gt_t_world_cam=gt_t_world_cam))

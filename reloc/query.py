@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from reloc.errors import RelocError
-from reloc.images import read_depth, read_gray
+from reloc.images import read_gray, read_registered_depth
 from reloc.localize import Localization, Localizer, QueryInput
 from reloc.tum import interpolate_poses, read_trajectory
 
@@ -41,7 +41,7 @@ class QueryRunner:
             poses, valid = interpolate_poses(self.traj, np.array([stamp]),
                                              self.localizer.data.max_dt_s)
             gt = poses[0] if valid[0] else None
-        depth = read_depth(depth_path, expected_size=size) if depth_path else None
+        depth = read_registered_depth(depth_path, cam) if depth_path else None
         return QueryInput(image=image, name=str(path), timestamp_s=stamp, depth_raw=depth,
                           gt_t_world_cam=gt)
 
