@@ -1,18 +1,17 @@
-"""Building a map from TUM RGB-D sequences (``reloc build-map``).
-
+"""Building a map from recordings (``reloc build-map``): TUM, 7-Scenes or ScanNet folders.
 For every colour frame with a depth frame and a pose (ground truth, or a given
 trajectory file): ORB on the raw image, keypoints undistorted with the camera
-model, depth read at the raw keypoint pixel (where TUM registers depth),
+model, depth read at the raw keypoint pixel (where TUM registers depth; other
+depth is registered first, ``Camera.register_depth``),
 back-projected to ``points_cam`` and moved into the world with ``t_world_cam``.
-Frames with ``index % every == offset`` are held out: recorded in the map but not
-mapped. Several recordings go into one map (one world frame: each recording's
-poses as given, each with its own camera); ``append_to`` adds recordings to an
-existing map without extracting its frames again.
+Frames with ``index % every == offset``, and a folder's test split, are held out:
+recorded in the map but not mapped. Several recordings go into one map (one world
+frame: each recording's poses as given, each with its own camera); ``append_to`` adds
+recordings to an existing map without extracting its frames again.
 
-With ``jobs > 1`` the frames are processed by spawned worker processes, started
-before the sequence is read so that their start-up overlaps it. The per-frame code
-is ``reloc._buildworker.frame_arrays`` for any number of jobs, so the map does not
-depend on it.
+With ``jobs > 1`` spawned worker processes (started before the folders are read)
+run the same per-frame code, ``reloc._buildworker.frame_arrays``: the map does not
+depend on the number of jobs.
 """
 
 from __future__ import annotations
@@ -41,6 +40,7 @@ from reloc._buildworker import (
 from reloc.camera import Camera, resolve_camera
 from reloc.errors import MapError, SequenceError
 from reloc.features import OrbConfig
+from reloc.layouts import count_frames, open_recording
 from reloc.mapdb import (
     Features,
     FrameTable,
@@ -50,7 +50,7 @@ from reloc.mapdb import (
     read_map,
     write_map,
 )
-from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, pose_coverage
+from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, pose_coverage
 
 logger = logging.getLogger(__name__)
 
@@ -290,19 +290,6 @@ def _chunks(n: int, jobs: int) -> list[tuple[int, int]]:
     return out
 
 
-def _listed_frames(root: Path) -> int:
-    """Data rows of ``root/rgb.txt`` (an upper bound of the mappable frames), 0 if it
-    cannot be read (``load_sequence`` reports why)."""
-    path = root / "rgb.txt"
-    try:
-        if not path.is_file():  # missing, a folder, a FIFO ...
-            return 0
-        with open(path, "rb") as f:
-            return sum(1 for ln in f if ln.strip() and not ln.lstrip().startswith(b"#"))
-    except (OSError, ValueError):  # ValueError: NUL in the path
-        return 0
-
-
 def default_jobs() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -324,7 +311,8 @@ class _Recorded:
 def _split(seq: Sequence, selection: FrameSelection) -> tuple[list[Frame], list[Frame],
                                                               dict[str, int]]:
     """Mapped and held-out frames of a sequence, and the mapped-role frames skipped by
-    reason (no depth; no pose: no ground truth, or outside / in a gap of a poses file)."""
+    reason (no depth; no pose: no ground truth, or outside / in a gap of a poses file,
+    or the layout's ``Sequence.no_pose_reason``). Test-split frames are held out."""
     from_file = seq.poses_source.get("kind") == "file"
     stamps = np.array([f.timestamp_s for f in seq.frames])
     valid = np.array([f.t_world_cam is not None for f in seq.frames])
@@ -336,10 +324,11 @@ def _split(seq: Sequence, selection: FrameSelection) -> tuple[list[Frame], list[
                if from_file else {"no_depth": 0, "no_groundtruth": 0})
     for fr, take, reason in zip(seq.frames, selection.mapped_roles(seq.frames), why,
                                 strict=True):
-        if not take:
+        if not take or fr.split == "test":
             heldout.append(fr)
         elif fr.t_world_cam is None:
-            skipped[reason if not from_file else f"no_pose_{reason}"] += 1
+            key = f"no_pose_{reason}" if from_file else seq.no_pose_reason.get(fr.index, reason)
+            skipped[key] = skipped.get(key, 0) + 1
         elif fr.depth is None:
             skipped["no_depth"] += 1
         else:
@@ -443,12 +432,12 @@ def build_map(
                                holdout_every=holdout_every, holdout_offset=holdout_offset)
     target = check_target(output, overwrite)
     # start the workers first: they start up while this process reads the sequence
-    early = min(jobs, sum(_listed_frames(r) for r in roots))
+    early = min(jobs, sum(count_frames(r) for r in roots))
     pool = _start_pool(early) if early > 1 else None
     try:
         recs: list[_Recorded] = []
         for root, pose_file in zip(roots, pose_files, strict=True):
-            seq = load_sequence(root, max_dt_s=max_dt_s, poses=pose_file)
+            seq = open_recording(root, max_dt_s=max_dt_s, poses=pose_file)
             mapped, heldout, skipped = _split(seq, selection)
             if not mapped:
                 raise SequenceError(
@@ -456,8 +445,8 @@ def build_map(
                     + ("" if selection.is_default else ", in --range and on --stride") + ")",
                     where=seq.root,
                 )
-            recs.append(_Recorded(seq, resolve_camera(camera, seq.root), mapped, heldout,
-                                  skipped))
+            recs.append(_Recorded(seq, resolve_camera(camera, seq.root, seq.camera), mapped,
+                                  heldout, skipped))
             if seq.poses_source.get("kind") == "file":
                 logger.info("%s: posed from %s; %d frames without a pose skipped (%d outside "
                             "the trajectory, %d in gaps between its samples)", seq.root,

@@ -49,7 +49,8 @@ from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import EvaluationError
 from reloc.geometry import cam_from_world, camera_to_world, pose_errors, quat_angle_deg
-from reloc.images import IMAGE_SUFFIXES, read_depth, read_gray, sample_depth_m
+from reloc.images import IMAGE_SUFFIXES, read_gray, read_registered_depth, sample_depth_m
+from reloc.layouts import open_recording
 from reloc.localize import (
     Localization,
     LocalizeConfig,
@@ -60,7 +61,7 @@ from reloc.localize import (
 )
 from reloc.mapdb import MapData
 from reloc.query import timestamp_from_name
-from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, read_file_list
+from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, read_file_list
 
 logger = logging.getLogger(__name__)
 
@@ -413,7 +414,7 @@ def _run_query(localizer: Localizer, root: Path, frame: Frame) -> QueryRecord:
     rec = QueryRecord(rgb=frame.rgb, index=frame.index, timestamp_s=frame.timestamp_s,
                       depth=frame.depth or "", gt_t_world_cam=gt, result=result,
                       best_gt_t_world_cam=_best_view_gt(localizer, result))
-    depth = read_depth(root / frame.depth, expected_size=size) if frame.depth else None
+    depth = read_registered_depth(root / frame.depth, cam) if frame.depth else None
     _difficulty(rec, localizer.data, depth, cam)
     if result.localized and depth is not None:
         rec.distance_est_m, rec.distance_ref_m, rec.distance_n = scene_distances(
@@ -537,9 +538,11 @@ def evaluate(
     ground truth (default: the map's, or ``DEFAULT_MAX_DT_S`` before the map is read).
     progress: optional wrapper of the iterable of images (e.g. tqdm). camera: the query
     camera when it differs from the map's (only with a map path; default: the camera of
-    the map's recording of ``sequence_dir``, else the map's first). jobs: queries run at
-    once in threads (OpenCV and faiss release the GIL; the results are the same and in
-    the same order). Raises EvaluationError (or another RelocError) for bad input.
+    the map's recording of ``sequence_dir``, else the folder layout's, else the map's
+    first). jobs: queries run at once in threads (OpenCV and faiss release the GIL; the
+    results are the same and in the same order). A folder of another layout
+    (``reloc.layouts``) that is not one of the map's recordings is queried with the
+    camera its layout implies. Raises EvaluationError (or another RelocError) for bad input.
     """
     t_start = time.perf_counter()
     if every < 1:
@@ -563,16 +566,18 @@ def evaluate(
             raise ValueError("config differs from the given Localizer's config")
         if camera is not None:
             raise ValueError("pass camera to the Localizer, not to evaluate")
-        seq = load_sequence(sequence_dir, max_dt_s=max_dt_s or localizer.data.max_dt_s)
+        seq = open_recording(sequence_dir, max_dt_s=max_dt_s or localizer.data.max_dt_s)
     else:
         # the folder first: a typo in it should not wait for the map to load
-        seq = load_sequence(sequence_dir, max_dt_s=max_dt_s or DEFAULT_MAX_DT_S)
+        seq = open_recording(sequence_dir, max_dt_s=max_dt_s or DEFAULT_MAX_DT_S)
         localizer = load_localizer(map_path_or_localizer, config, camera)
         if max_dt_s is None and localizer.data.max_dt_s != seq.max_dt_s:
-            seq = load_sequence(sequence_dir, max_dt_s=localizer.data.max_dt_s)
+            seq = open_recording(sequence_dir, max_dt_s=localizer.data.max_dt_s)
         recording = matching_recording(seq, localizer.data)
         if camera is None and recording is not None:
             localizer.camera = localizer.data.recordings[recording].camera
+        elif camera is None and seq.camera is not None:  # the folder's layout knows its camera
+            localizer.camera = seq.camera
     data = localizer.data
     frames, source, left_out = select_queries(seq, data)
     n_available = len(frames)

@@ -30,12 +30,15 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO, Union
+from typing import TYPE_CHECKING, TextIO, Union
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from reloc.errors import FormatError, SequenceError
+
+if TYPE_CHECKING:
+    from reloc.camera import Camera
 
 logger = logging.getLogger(__name__)
 
@@ -73,7 +76,8 @@ class Frame:
 
     index: position in rgb.txt (0-based, among data rows); rgb / depth: paths
     relative to the sequence folder (depth None when no depth frame is close
-    enough); t_world_cam: (7,) tx ty tz qx qy qz qw or None without ground truth.
+    enough); t_world_cam: (7,) tx ty tz qx qy qz qw or None without ground truth;
+    split: "train" / "test" when the folder's split files name it (``reloc.layouts``).
     """
 
     index: int
@@ -82,6 +86,7 @@ class Frame:
     depth: str | None
     depth_timestamp_s: float | None
     t_world_cam: np.ndarray | None
+    split: str | None = None
 
 
 @dataclass
@@ -91,6 +96,9 @@ class Sequence:
     groundtruth: the trajectory the frames were posed from (``groundtruth.txt``, or
     the ``poses`` file of ``load_sequence``); poses_source: where it came from
     (``{"kind": "groundtruth" | "file", "path", "sha256", "n_samples", "span_s"}``).
+    Other layouts (``reloc.layouts``) fill the same fields: layout names the layout,
+    camera is the camera it implies (None for TUM), no_pose_reason says why a frame
+    (by index) has no pose when that is not "no_groundtruth".
     """
 
     root: Path
@@ -100,6 +108,9 @@ class Sequence:
     n_depth: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
     poses_source: dict = field(default_factory=dict)
+    layout: str = "tum"
+    camera: Camera | None = None
+    no_pose_reason: dict[int, str] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
