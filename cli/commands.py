@@ -11,6 +11,7 @@ import click
 from reloc.camera import PRESETS
 from reloc.cli.main import FiniteFloatRange, cli, configure_logging, human_bytes, progress_bar
 from reloc.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind
+from reloc.layout_kinds import LAYOUTS
 
 
 def verbosity_options(func):
@@ -35,7 +36,8 @@ def _quiet() -> bool:
 
 
 CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YAML file "
-               "(default: SEQUENCE_DIR/camera.yaml, else the preset named by the folder).")
+               "(default: SEQUENCE_DIR/camera.yaml, else the layout's camera -- 7scenes, "
+               "ScanNet's intrinsic/ files -- else the preset named by the folder).")
 
 
 def matching_options(func):
@@ -92,7 +94,7 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
 @click.option("--append-to", type=click.Path(path_type=Path), default=None, metavar="MAP.h5",
               help="Add the recordings to this map (its frames are kept, not re-extracted; "
               "same ORB settings).")
-@click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml", help=CAMERA_HELP)
+@click.option("--camera", default=None, metavar="PRESET|FILE.yaml", help=CAMERA_HELP)
 @click.option("--features", type=click.IntRange(min=1, max=100_000), default=1000,
               show_default=True, help="ORB features per frame.")
 @click.option("--levels", type=click.IntRange(min=1, max=32), default=8, show_default=True,
@@ -129,8 +131,8 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
 def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, features, levels,
                   scale_factor, fast_threshold, detector, min_fast_threshold, holdout_every,
                   holdout_offset, range_text, stride, max_dt, index_kind, jobs, overwrite):
-    """Build a map of SEQUENCE_DIR... (TUM RGB-D sequence folders, one recording each, in
-    one world frame) into one HDF5 file."""
+    """Build a map of SEQUENCE_DIR... (TUM RGB-D, 7-Scenes or ScanNet folders, one
+    recording each, in one world frame) into one HDF5 file."""
     from reloc.build import build_map, default_jobs, parse_range
     from reloc.features import OrbConfig
 
@@ -196,7 +198,9 @@ def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, feature
     click.echo(f"time         {report.seconds:.1f} s")
 
 
-_SKIP_WORDS = {"no_pose_outside_trajectory": "without a pose: outside the trajectory",
+_SKIP_WORDS = {"invalid_pose": "with a pose of -inf/NaN",
+               "no_pose_file": "without a pose file",
+               "no_pose_outside_trajectory": "without a pose: outside the trajectory",
                "no_pose_trajectory_gap": "without a pose: in a gap between its samples"}
 
 
@@ -257,12 +261,16 @@ def info_cmd(map_path, as_json):
               help="Number of colour frames (30 Hz).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the scene textures and the camera path.")
+@click.option("--layout", type=click.Choice(LAYOUTS), default="tum", show_default=True,
+              help="Folder layout: TUM RGB-D, 7-Scenes (seq-XX folders, split files) or "
+              "ScanNet export (color/ depth/ pose/ intrinsic/).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing synthetic sequence.")
 @verbosity_options
-def synth_cmd(out_dir, frames, seed, overwrite):
-    """Write a synthetic RGB-D sequence in TUM layout (textured room, smooth camera path)."""
-    from reloc.synth import synthesize_sequence
+def synth_cmd(out_dir, frames, seed, layout, overwrite):
+    """Write a synthetic RGB-D recording (textured room, smooth camera path) in a layout."""
+    from reloc.synth.layouts import synthesize_layout
 
-    info = synthesize_sequence(out_dir, n_frames=frames, seed=seed, overwrite=overwrite)
+    info = synthesize_layout(out_dir, layout, n_frames=frames, seed=seed, overwrite=overwrite)
     if not _quiet():
-        click.echo(f"wrote {info.n_frames} frames (seed {info.seed}) to {info.out_dir}")
+        click.echo(f"wrote {len(info.rgb)} frames (seed {info.seed}, {layout} layout) to "
+                   f"{info.out_dir}")

@@ -40,12 +40,14 @@ like a complete sequence.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -217,7 +219,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     path.write_bytes(buf.tobytes())
 
 
-def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
+def _check_out_dir(out_dir: Path, overwrite: bool, own: frozenset[str] = _OWN_ENTRIES) -> None:
     if not out_dir.exists():
         return
     if not out_dir.is_dir():
@@ -231,13 +233,39 @@ def _check_out_dir(out_dir: Path, overwrite: bool) -> None:
             where=out_dir,
             hint="pass overwrite=True to replace it",
         )
-    foreign = sorted(entries - _OWN_ENTRIES)
+    foreign = sorted(entries - own)
     if foreign:
         raise SequenceError(
             f"refusing to overwrite a folder that holds other files ({', '.join(foreign[:5])})",
             where=out_dir,
             hint="choose an empty or new folder",
         )
+
+
+@contextlib.contextmanager
+def staging_folder(out_dir: Path) -> Iterator[Path]:
+    """A hidden temporary sibling of ``out_dir`` to fill; renamed to ``out_dir`` when the
+    block ends normally (``swap_into_place``; the caller checked ``out_dir`` before),
+    deleted otherwise. Write failures raise ``SequenceError``."""
+    parent = out_dir.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=parent))
+        # mkdtemp makes the folder 0700; the sequence gets the umask's permissions instead
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)
+    except OSError as exc:
+        raise SequenceError(f"cannot create folder: {exc.strerror or exc}", where=parent) from exc
+    try:
+        yield tmp
+        swap_into_place(tmp, out_dir)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise SequenceError(f"cannot write sequence: {exc}", where=out_dir) from exc
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def synthesize_sequence(
@@ -318,17 +346,7 @@ def synthesize_sequence(
 
     scene = make_scene(seed)
 
-    parent = out_dir.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=parent))
-        # mkdtemp makes the folder 0700; the sequence gets the umask's permissions instead
-        umask = os.umask(0)
-        os.umask(umask)
-        tmp.chmod(0o777 & ~umask)
-    except OSError as exc:
-        raise SequenceError(f"cannot create folder: {exc.strerror or exc}", where=parent) from exc
-    try:
+    with staging_folder(out_dir) as tmp:
         (tmp / "rgb").mkdir()
         (tmp / "depth").mkdir()
         for i in range(n_frames):
@@ -360,15 +378,6 @@ def synthesize_sequence(
             lines = [header, "# file: 'synthetic'\n", "# timestamp filename\n"]
             lines += [f"{n} {kind}/{n}.png\n" for n in names]
             (tmp / f"{kind}.txt").write_text("".join(lines))
-
-        # Checked above: out_dir is absent, empty, or (overwrite) a previous sequence.
-        swap_into_place(tmp, out_dir)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise SequenceError(f"cannot write sequence: {exc}", where=out_dir) from exc
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
     logger.debug(
         "synthesized %d frames (seed %d) into %s in %.2f s",
