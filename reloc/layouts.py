@@ -187,6 +187,24 @@ def read_split(path: Path, root: Path) -> list[int]:
     return out
 
 
+def _frame(root: Path, index: int, stamp: float, color: Path, depth: Path, pose_file: Path,
+           split: str | None, no_pose: dict[int, str]) -> Frame:
+    """One frame of a layout with a pose file per frame; ``no_pose`` gets the reason
+    when it has no pose (no file, or a pose of -inf / NaN)."""
+    pose = None
+    if pose_file.is_file():
+        pose = read_pose_4x4(pose_file)
+        if pose is None:
+            no_pose[index] = INVALID_POSE
+    else:
+        no_pose[index] = NO_POSE_FILE
+    has_depth = depth.is_file()
+    return Frame(index=index, timestamp_s=stamp, rgb=str(color.relative_to(root)),
+                 depth=str(depth.relative_to(root)) if has_depth else None,
+                 depth_timestamp_s=stamp if has_depth else None, t_world_cam=pose,
+                 split=split)
+
+
 def _seven_frames(root: Path, folder: Path, seq_number: int, split: str | None,
                   first_index: int, no_pose: dict[int, str]) -> list[Frame]:
     frames = []
@@ -194,23 +212,10 @@ def _seven_frames(root: Path, folder: Path, seq_number: int, split: str | None,
                    if (m := _SEVEN_COLOR.match(p.name)))
     for number, color in found:
         stem = color.split(".")[0]  # frame-NNNNNN
-        depth = folder / f"{stem}.depth.png"
-        pose_file = folder / f"{stem}.pose.txt"
-        index = first_index + len(frames)
-        pose = None
-        if pose_file.is_file():
-            pose = read_pose_4x4(pose_file)
-            if pose is None:
-                no_pose[index] = INVALID_POSE
-        else:
-            no_pose[index] = NO_POSE_FILE
-        stamp = seq_number * SEQUENCE_SPAN_S + number / FRAME_RATE_HZ
-        rel = folder.relative_to(root)
-        frames.append(Frame(
-            index=index, timestamp_s=stamp, rgb=str(rel / color),
-            depth=str(rel / depth.name) if depth.is_file() else None,
-            depth_timestamp_s=stamp if depth.is_file() else None, t_world_cam=pose,
-            split=split))
+        frames.append(_frame(root, first_index + len(frames),
+                             seq_number * SEQUENCE_SPAN_S + number / FRAME_RATE_HZ,
+                             folder / color, folder / f"{stem}.depth.png",
+                             folder / f"{stem}.pose.txt", split, no_pose))
     return frames
 
 
@@ -270,21 +275,9 @@ def _load_scannet(root: Path) -> tuple[list[Frame], dict[int, str], Camera]:
     frames: list[Frame] = []
     no_pose: dict[int, str] = {}
     for number, color in found:
-        index = len(frames)
-        pose_file = root / "pose" / f"{number}.txt"
-        pose = None
-        if pose_file.is_file():
-            pose = read_pose_4x4(pose_file)
-            if pose is None:
-                no_pose[index] = INVALID_POSE
-        else:
-            no_pose[index] = NO_POSE_FILE
-        depth = root / "depth" / f"{number}.png"
-        stamp = number / FRAME_RATE_HZ
-        frames.append(Frame(index=index, timestamp_s=stamp, rgb=f"color/{color}",
-                            depth=f"depth/{number}.png" if depth.is_file() else None,
-                            depth_timestamp_s=stamp if depth.is_file() else None,
-                            t_world_cam=pose))
+        frames.append(_frame(root, len(frames), number / FRAME_RATE_HZ, root / "color" / color,
+                             root / "depth" / f"{number}.png", root / "pose" / f"{number}.txt",
+                             None, no_pose))
     if not frames:
         raise SequenceError("color/ holds no N.jpg images", where=root / "color")
     first_depth = next((root / f.depth for f in frames if f.depth), None)
