@@ -58,12 +58,20 @@ def best_two(px, py, r, pred, m_desc, order, left, x0, y0, band_px, tx, ty, t_oc
 
 
 @_jit
-def normal_equations(Xc, uv, sig, w_pt, fx, fy, cx, cy, delta):  # pragma: no cover
+def normal_equations(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta):  # pragma: no cover
     H = np.zeros((6, 6))
     g = np.zeros(6)
     J = np.zeros((2, 6))
-    for i in range(Xc.shape[0]):
-        x, y, z = Xc[i, 0], Xc[i, 1], Xc[i, 2]
+    n_used = 0
+    for i in range(X.shape[0]):
+        if not use[i]:
+            continue
+        x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        if not z > 1e-6:
+            continue
+        n_used += 1
         iz = 1.0 / z
         xz, yz = x * iz, y * iz
         s = sig[i]
@@ -90,4 +98,4 @@ def normal_equations(Xc, uv, sig, w_pt, fx, fy, cx, cy, delta):  # pragma: no co
     for a in range(6):
         for b in range(a):
             H[a, b] = H[b, a]
-    return H, g
+    return H, g, n_used

@@ -388,16 +388,21 @@ def refine_pose(
         r[~(z > 1e-6)] = np.inf
         return Xc, r
 
+    compiled = kernels.enabled()
+    if compiled:
+        X, uv = np.ascontiguousarray(X), np.ascontiguousarray(uv)
     for _ in range(rounds):
         converged = False
         for _ in range(iterations):
-            Xc, r = residuals(R, t)
-            use = inl & np.isfinite(r).all(axis=1)
-            if use.sum() < 4:
-                break
-            if kernels.enabled():
-                H, g = kernels.normal_equations(Xc[use], uv[use], sig[use], wts[use], K, delta)
+            if compiled:  # the same normal equations as below, in one compiled loop
+                H, g, n_used = kernels.normal_equations(X, uv, sig, wts, inl, R, t, K, delta)
+                if n_used < 4:
+                    break
             else:
+                Xc, r = residuals(R, t)
+                use = inl & np.isfinite(r).all(axis=1)
+                if use.sum() < 4:
+                    break
                 Xu, ru, su = Xc[use], r[use], sig[use]
                 J = jacobian(Xu, su)
                 e = np.linalg.norm(ru, axis=1)

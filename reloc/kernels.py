@@ -52,10 +52,14 @@ def best_two(px: np.ndarray, py: np.ndarray, r: np.ndarray, pred: np.ndarray,
                                    float(band_px), tx, ty, t_oct, t_desc)
 
 
-def normal_equations(Xc: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,
-                     K: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+def normal_equations(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,
+                     use: np.ndarray, R_cam_world: np.ndarray, t_cam_world: np.ndarray,
+                     K: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray, int]:
     """Gauss-Newton normal equations (H (6, 6), g (6,)) of the Huber-weighted,
-    sigma-scaled reprojection residuals at camera-frame points Xc (N, 3) (z > 0),
-    for the left perturbation (rotation vector, then translation)."""
-    return _compiled().normal_equations(Xc, uv, sig, w_pt, float(K[0, 0]), float(K[1, 1]),
-                                           float(K[0, 2]), float(K[1, 2]), float(delta))
+    sigma-scaled reprojection residuals of the world points X (N, 3) where ``use`` and in
+    front of the camera (z > 1e-6), for the left perturbation (rotation vector, then
+    translation), and the number of points used."""
+    H, g, n = _compiled().normal_equations(
+        X, uv, sig, w_pt, use, R_cam_world, t_cam_world, float(K[0, 0]), float(K[1, 1]),
+        float(K[0, 2]), float(K[1, 2]), float(delta))
+    return H, g, int(n)
