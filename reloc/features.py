@@ -23,13 +23,16 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 
 from reloc.workers import background
+
+T = TypeVar("T")
 
 KEYPOINT_COLUMNS = ("x", "y", "size", "angle", "octave", "response")
 DESCRIPTOR_BYTES = 32
@@ -141,22 +144,40 @@ def extract(image: np.ndarray, config: OrbConfig | None = None, *,
     machine. Other detectors and values of ``threads`` extract in the calling thread.
     """
     config = config or OrbConfig()
+    if config.detector == "grid" and threads >= 2 and FINE_LEVELS < config.n_levels:
+        kps, desc, _, _ = extract_overlapped(image, config, None)
+        return kps, desc
     gray = to_gray(image)
     if config.detector == "grid":
-        split = min(FINE_LEVELS, config.n_levels)
-        if threads >= 2 and split < config.n_levels:
-            coarse = background(_grid_features, gray, config, range(split, config.n_levels))
-            parts = [_grid_features(gray, config, range(split)), coarse.result()]
-        else:
-            parts = [_grid_features(gray, config, range(config.n_levels))]
-        if not any(len(arr) for arr, _ in parts):
-            return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
-        return (np.concatenate([arr for arr, _ in parts]),
-                np.concatenate([desc for _, desc in parts]))
+        return _grid_features(gray, config, range(config.n_levels))
     kps, desc = _detector(config).detectAndCompute(gray, None)
     if desc is None or len(kps) == 0:
         return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
     return _keypoint_array(kps), np.ascontiguousarray(desc, dtype=np.uint8)
+
+
+def extract_overlapped(image: np.ndarray, config: OrbConfig,
+                       then: Callable[[np.ndarray], T] | None
+                       ) -> tuple[np.ndarray, np.ndarray, int, T | None]:
+    """``extract(threads=2)`` of a ``grid`` config that also runs ``then(descriptors)`` on
+    the coarse levels' descriptors in the worker thread as soon as they are computed
+    (e.g. their index search, which then overlaps the fine levels' extraction).
+
+    Returns keypoints, descriptors (as ``extract``: fine levels first), the number of
+    fine-level rows (the coarse ones follow) and ``then``'s result (None without
+    ``then`` or coarse features)."""
+    gray = to_gray(image)
+    coarse_levels = range(min(FINE_LEVELS, config.n_levels), config.n_levels)
+
+    def coarse() -> tuple[np.ndarray, np.ndarray, T | None]:
+        arr, desc = _grid_features(gray, config, coarse_levels)
+        return arr, desc, (then(desc) if then is not None and len(desc) else None)
+
+    job = background(coarse)
+    fine_arr, fine_desc = _grid_features(gray, config, range(coarse_levels.start))
+    arr, desc, after = job.result()
+    return (np.concatenate([fine_arr, arr]), np.concatenate([fine_desc, desc]),
+            len(fine_arr), after)
 
 
 def _keypoint_array(kps: Any) -> np.ndarray:

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from reloc import localmap
+from reloc import features, localmap
 from reloc.camera import Camera
 from reloc.features import extract
 from reloc.geometry import (
@@ -240,6 +240,15 @@ def dumps_localization(d: dict[str, Any]) -> str:
     return json.dumps(d, default=_json_value)
 
 
+@dataclass(frozen=True)
+class _KnnPart:
+    """The index search of a query's descriptors from row ``start`` on."""
+
+    start: int
+    dist: np.ndarray
+    rows: np.ndarray
+
+
 @dataclass
 class _Verified:
     """One candidate view after geometric verification."""
@@ -303,14 +312,14 @@ class Localizer:
     def localize(self, query: QueryInput) -> Localization:
         cfg = self.config
         watch = _Stopwatch()
-        feats = self.extract(query.image)
+        feats, coarse_knn = self.extract_overlapped(query.image)
         watch.lap("extract")
         n_kp = len(feats)
         if n_kp < cfg.min_keypoints:
             return self._answer(query, watch, STATUS_NO_MATCH,
                                 f"too few features ({n_kp} < {cfg.min_keypoints})",
                                 n_keypoints=n_kp)
-        cands = self.retrieve(feats)
+        cands = self.retrieve(feats, coarse_knn)
         watch.lap("retrieve")
         base: dict[str, Any] = {"n_keypoints": n_kp, "n_candidates": len(cands),
                                 "query_keypoints_px": feats.keypoints[:, :2]}
@@ -358,16 +367,39 @@ class Localizer:
         """ORB keypoints and descriptors with the map's settings, undistorted."""
         keypoints, desc = extract(image, self.data.orb_config,
                                   threads=self.config.threads)
+        return self._features(keypoints, desc)
+
+    def extract_overlapped(self, image: np.ndarray) -> tuple[QueryFeatures, _KnnPart | None]:
+        """``extract``; with ``threads >= 2``, index retrieval and the ``grid`` detector,
+        the coarse pyramid levels' descriptors are searched in the index by the worker
+        thread that extracted them, while the calling thread extracts the fine levels.
+        Returns the features and that part of the search (for ``retrieve``), or None."""
+        cfg, orb = self.config, self.data.orb_config
+        if (cfg.threads < 2 or self.retriever.mode is not RetrievalMode.INDEX
+                or orb.detector != "grid" or features.FINE_LEVELS >= orb.n_levels):
+            return self.extract(image), None
+        keypoints, desc, n_fine, coarse = features.extract_overlapped(
+            image, orb, lambda d: self.retriever.search(d, cfg.knn, threads=1))
+        part = None if coarse is None else _KnnPart(n_fine, *coarse)
+        return self._features(keypoints, desc), part
+
+    def _features(self, keypoints: np.ndarray, desc: np.ndarray) -> QueryFeatures:
         undist = (self.camera.undistort_points(keypoints[:, :2]) if len(keypoints)
                   else np.zeros((0, 2)))
         return QueryFeatures(keypoints, undist, desc)
 
-    def retrieve(self, feats: QueryFeatures) -> list[Candidate]:
-        """The top-K candidate views, most votes first."""
+    def retrieve(self, feats: QueryFeatures, known: _KnnPart | None = None) -> list[Candidate]:
+        """The top-K candidate views, most votes first. ``known``: the index search of
+        the descriptors from row ``known.start`` on, done already (``extract_overlapped``);
+        the rows before it are searched here (the same lists as one search of all)."""
         cfg = self.config
+        knn_lists = None
+        if known is not None:
+            dist, rows = self.retriever.search(feats.descriptors[:known.start], cfg.knn)
+            knn_lists = (np.concatenate([dist, known.dist]), np.concatenate([rows, known.rows]))
         return self.retriever.rank(feats.descriptors, top_k=cfg.top_k, ratio=cfg.ratio,
                                    max_distance=cfg.max_distance, knn=cfg.knn,
-                                   mutual=cfg.mutual)
+                                   mutual=cfg.mutual, knn_lists=knn_lists)
 
     def match(self, feats: QueryFeatures, cand: Candidate) -> Candidate:
         """A candidate with its full ratio-tested matches (all its descriptors)."""

@@ -148,11 +148,25 @@ class Retriever:
                                "(rebuild the map to store one)", DEFAULT_INDEX)
                 self._index = build_index(DEFAULT_INDEX, data.features.descriptors)
 
+    def search(self, query_desc: np.ndarray, knn: int, *, threads: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """``index`` mode: the ``knn`` nearest map descriptors of each query descriptor,
+        (distances (M, knn), map rows (M, knn)). ``threads``: faiss threads for this call
+        in the calling thread (None: as set)."""
+        assert self._index is not None, "search needs index retrieval"
+        if threads is not None:
+            from reloc.index import set_num_threads
+
+            set_num_threads(threads)
+        return self._index.search(query_desc, knn)
+
     def rank(self, query_desc: np.ndarray, *, top_k: int = 5, ratio: float = 0.8,
-             max_distance: int = 64, knn: int = 8, mutual: bool = False) -> list[Candidate]:
+             max_distance: int = 64, knn: int = 8, mutual: bool = False,
+             knn_lists: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
         """The ``top_k`` frames with most votes (ties: lower frame first), best first,
         frames without a vote left out. ``exact`` candidates come matched (their votes
-        are their matches); ``index`` candidates are matched by ``match``."""
+        are their matches); ``index`` candidates are matched by ``match``. ``knn_lists``:
+        the result of ``search(query_desc, knn)`` when it is already known."""
         if len(query_desc) == 0:
             return []
         if self.mode is RetrievalMode.EXACT:
@@ -167,8 +181,9 @@ class Retriever:
             return cands
         from reloc.index import frame_votes, top_frames
 
-        assert self._index is not None
-        dist, rows = self._index.search(query_desc, knn)
+        if knn_lists is None:
+            knn_lists = self.search(query_desc, knn)
+        dist, rows = knn_lists
         votes, _ = frame_votes(dist, rows, None, self.data.n_frames, ratio=ratio,
                                max_distance=max_distance,
                                feature_offsets=self.data.feature_offsets)
