@@ -210,17 +210,34 @@ def _poses_text(poses: dict) -> str:
 
 
 @cli.command("info")
-@click.argument("map_path", metavar="MAP.h5", type=click.Path(path_type=Path))
+@click.argument("map_path", metavar="MAP.h5|MAPSET", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @verbosity_options
 def info_cmd(map_path, as_json):
-    """Describe a map file."""
+    """Describe a map file, or a map set (a folder of maps or a NAME.mapset.json)."""
     from reloc.mapdb import map_summary
+    from reloc.mapset import is_map_set, set_summary
 
+    if is_map_set(map_path):
+        s = set_summary(map_path)
+        if as_json:
+            click.echo(json.dumps(s, indent=2))
+            return
+        click.echo(f"map set        {s['path']}: {s['n_shards']} shards, {s['n_frames']} "
+                   f"mapped frames, {s['n_heldout']} held out, {s['n_features']} features, "
+                   f"{s['orb_config']}, {human_bytes(s['size_bytes'])}")
+        for sh in s["shards"]:
+            click.echo("")
+            _print_map_summary(sh)
+        return
     s = map_summary(map_path)
     if as_json:
         click.echo(json.dumps(s, indent=2))
         return
+    _print_map_summary(s)
+
+
+def _print_map_summary(s: dict) -> None:
     cam = s["camera"]
     click.echo(f"map            {s['path']}")
     click.echo(f"format         version {s['format_version']} (reloc {s['reloc_version']}, "

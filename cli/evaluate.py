@@ -60,7 +60,8 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @cli.command("evaluate")
 @click.argument("sequence_dir", type=click.Path(path_type=Path))
 @click.option("--map", "map_path", type=click.Path(path_type=Path), required=True,
-              help="Map file built by reloc build-map.")
+              help="Map file built by reloc build-map, or a map set (a folder of maps or "
+              "a NAME.mapset.json manifest).")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
               help="Report folder [default: ./reloc-report-<sequence name>].")
 @click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -71,8 +72,9 @@ def format_human(d: dict) -> str:
     lines.append(f"status       {status}" + (f": {d['reason']}" if d["reason"] else ""))
     bf = d.get("best_frame")
     if bf:
-        lines.append(f"best view    map frame {bf['map_frame']} (sequence index {bf['index']}, "
-                     f"t={bf['timestamp']:.6f}, {bf['rgb']})")
+        shard = f"shard {bf['shard']}, " if bf.get("shard") else ""
+        lines.append(f"best view    {shard}map frame {bf['map_frame']} (sequence index "
+                     f"{bf['index']}, t={bf['timestamp']:.6f}, {bf['rgb']})")
     lines.append(f"features     {d['n_keypoints']} keypoints, {d['n_matches']} matches to the "
                  f"best view (ratio {d['match_ratio']:.2f}), {d['n_inliers']} inlier keypoints "
                  f"over {d['n_local_frames']} mapped views")
@@ -115,7 +117,8 @@ def format_human(d: dict) -> str:
 @cli.command("query")
 @click.argument("images", nargs=-1)
 @click.option("--map", "map_path", type=click.Path(path_type=Path), required=True,
-              help="Map file built by reloc build-map.")
+              help="Map file built by reloc build-map, or a map set (a folder of maps or "
+              "a NAME.mapset.json manifest).")
 @click.option("--from-list", type=click.Path(path_type=Path), default=None,
               help="Text file with one image path per line.")
 @click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
@@ -141,7 +144,7 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
     With several images: 0 when all were processed.
     """
     from reloc.camera import resolve_camera
-    from reloc.localize import load_localizer
+    from reloc.mapset import MapSet, load_map
     from reloc.query import QueryRunner
 
     if not images and from_list is None:
@@ -153,7 +156,7 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
     config = config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inliers,
                                  min_match_ratio, ransac_px)
     cam = resolve_camera(camera) if camera else None
-    localizer = load_localizer(map_path, config, cam)
+    localizer = load_map(map_path, config, cam)
     cameras = {r.camera for r in localizer.data.recordings}
     if cam is None and len(cameras) > 1:
         logging.getLogger("reloc.cli").warning(
@@ -185,7 +188,12 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
     if draw and last is not None:
         from reloc.draw import draw_matches
 
-        draw_matches(localizer, runner.last_image_path, last, draw)
+        if isinstance(localizer, MapSet):  # the best view's shard draws it
+            owner, frame = localizer.owner(last)
+            last = dataclasses.replace(last, best_frame=frame)
+        else:
+            owner = localizer
+        draw_matches(owner, runner.last_image_path, last, draw)
         if not as_json:
             click.echo(f"drawing      {draw}")
     if n_done == 0:

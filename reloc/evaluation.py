@@ -40,7 +40,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,17 +48,24 @@ from reloc import metrics
 from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import EvaluationError
-from reloc.geometry import cam_from_world, camera_to_world, pose_errors, quat_angle_deg
+from reloc.geometry import (
+    cam_from_world,
+    camera_to_world,
+    pose_errors,
+    quat_angle_deg,
+    world_to_camera,
+)
 from reloc.images import IMAGE_SUFFIXES, read_depth, read_gray, sample_depth_m
 from reloc.localize import (
     Localization,
     LocalizeConfig,
     Localizer,
     QueryInput,
-    inlier_depths_m,
-    load_localizer,
 )
 from reloc.mapdb import MapData
+
+if TYPE_CHECKING:
+    from reloc.mapset import MapSet
 from reloc.query import timestamp_from_name
 from reloc.tum import DEFAULT_MAX_DT_S, Frame, Sequence, load_sequence, read_file_list
 
@@ -303,29 +310,30 @@ def _subsample(items: list, every: int, limit: int | None) -> list:
 # ------------------------------------------------------------------------- running
 
 
-def scene_distances(depth_raw: np.ndarray, result: Localization, data: MapData,
-                    depth_scale: float) -> tuple[float | None, float | None, int]:
+def scene_distances(depth_raw: np.ndarray, result: Localization, depth_scale: float
+                    ) -> tuple[float | None, float | None, int]:
     """(estimated, measured, n): medians over the best view's inlier keypoints that have
     a valid reading in the query's depth image ``depth_raw`` (uint16, raw pixels).
 
     measured: the query depth at the raw keypoint pixel, rejecting zeros and depth
     edges like the map builder (``reloc.images.sample_depth_m``); estimated: the depth
-    of the matched map points in the estimated camera frame (``inlier_depths_m``) at
+    of the matched map points (``result.inlier_points_world``) in the estimated camera frame at
     the same keypoints. (None, None, 0) without a valid reading.
     """
     if result.inlier_pairs is None or result.query_keypoints_px is None \
+            or result.inlier_points_world is None \
             or len(result.inlier_pairs) == 0 or result.t_world_cam is None:
         return None, None, 0
     px = result.query_keypoints_px[result.inlier_pairs[:, 0], :2]
     measured = sample_depth_m(depth_raw, px, depth_scale).astype(np.float64)
-    estimated = inlier_depths_m(data, result.inlier_pairs, result.t_world_cam)
+    estimated = world_to_camera(result.inlier_points_world, result.t_world_cam)[:, 2]
     ok = np.isfinite(measured) & np.isfinite(estimated) & (estimated > 0)
     if not ok.any():
         return None, None, 0
     return float(np.median(estimated[ok])), float(np.median(measured[ok])), int(ok.sum())
 
 
-def _best_view_gt(localizer: Localizer, result: Localization) -> np.ndarray:
+def _best_view_gt(localizer: Localizer | MapSet, result: Localization) -> np.ndarray:
     if result.best_frame is None:
         return _NAN7
     return np.asarray(localizer.data.frames.t_world_cam[result.best_frame], np.float64)
@@ -401,7 +409,7 @@ def _difficulty(rec: QueryRecord, data: MapData, depth: np.ndarray | None,
             rec.overlap_best_view = float(ov[np.flatnonzero(scan == best_view)[0]])
 
 
-def _run_query(localizer: Localizer, root: Path, frame: Frame) -> QueryRecord:
+def _run_query(localizer: Localizer | MapSet, root: Path, frame: Frame) -> QueryRecord:
     cam = localizer.camera
     size = (cam.width, cam.height)
     image = read_gray(root / frame.rgb, expected_size=size)
@@ -417,11 +425,11 @@ def _run_query(localizer: Localizer, root: Path, frame: Frame) -> QueryRecord:
     _difficulty(rec, localizer.data, depth, cam)
     if result.localized and depth is not None:
         rec.distance_est_m, rec.distance_ref_m, rec.distance_n = scene_distances(
-            depth, result, localizer.data, cam.depth_scale)
+            depth, result, cam.depth_scale)
     return rec
 
 
-def _run_negative(localizer: Localizer, path: Path, folder: Path) -> QueryRecord:
+def _run_negative(localizer: Localizer | MapSet, path: Path, folder: Path) -> QueryRecord:
     cam = localizer.camera
     image = read_gray(path, expected_size=(cam.width, cam.height))
     stamp = timestamp_from_name(path)
@@ -517,7 +525,7 @@ def map_info(data: MapData) -> dict[str, Any]:
 
 def evaluate(
     sequence_dir: str | Path,
-    map_path_or_localizer: str | Path | Localizer,
+    map_path_or_localizer: str | Path | Localizer | MapSet,
     *,
     config: LocalizeConfig | None = None,
     every: int = 1,
@@ -530,16 +538,17 @@ def evaluate(
 ) -> EvaluationResult:
     """Localize the query frames of ``sequence_dir`` (and the negatives) and measure.
 
-    map_path_or_localizer: a map file (loaded with ``config``, default
-    ``LocalizeConfig()``) or a ready ``Localizer`` (then ``config`` must be None or
-    equal to its config). every / limit: keep every N-th query, then the first N
-    (applied to the negatives as well). max_dt_s: association tolerance of depth and
-    ground truth (default: the map's, or ``DEFAULT_MAX_DT_S`` before the map is read).
-    progress: optional wrapper of the iterable of images (e.g. tqdm). camera: the query
-    camera when it differs from the map's (only with a map path; default: the camera of
-    the map's recording of ``sequence_dir``, else the map's first). jobs: queries run at
-    once in threads (OpenCV and faiss release the GIL; the results are the same and in
-    the same order). Raises EvaluationError (or another RelocError) for bad input.
+    map_path_or_localizer: a map file or map set (``reloc.mapset``; loaded with
+    ``config``, default ``LocalizeConfig()``) or a ready ``Localizer`` or ``MapSet``
+    (then ``config`` must be None or equal to its config). every / limit: keep every
+    N-th query, then the first N (applied to the negatives as well). max_dt_s:
+    association tolerance of depth and ground truth (default: the map's, or
+    ``DEFAULT_MAX_DT_S`` before the map is read). progress: optional wrapper of the
+    iterable of images (e.g. tqdm). camera: the query camera when it differs from the
+    map's (only with a map path; default: the camera of the map's recording of
+    ``sequence_dir``, else the map's first). jobs: queries run at once in threads
+    (OpenCV and faiss release the GIL; the results are the same and in the same order).
+    Raises EvaluationError (or another RelocError) for bad input.
     """
     t_start = time.perf_counter()
     if every < 1:
@@ -557,7 +566,9 @@ def evaluate(
             raise EvaluationError("the negatives folder is the evaluated sequence itself",
                                   where=neg_root, hint="negatives must show another scene")
         neg_paths = _subsample(negative_images(neg_root), every, limit)
-    if isinstance(map_path_or_localizer, Localizer):
+    from reloc.mapset import MapSet, load_map
+
+    if isinstance(map_path_or_localizer, (Localizer, MapSet)):
         localizer = map_path_or_localizer
         if config is not None and config != localizer.config:
             raise ValueError("config differs from the given Localizer's config")
@@ -567,7 +578,7 @@ def evaluate(
     else:
         # the folder first: a typo in it should not wait for the map to load
         seq = load_sequence(sequence_dir, max_dt_s=max_dt_s or DEFAULT_MAX_DT_S)
-        localizer = load_localizer(map_path_or_localizer, config, camera)
+        localizer = load_map(map_path_or_localizer, config, camera)
         if max_dt_s is None and localizer.data.max_dt_s != seq.max_dt_s:
             seq = load_sequence(sequence_dir, max_dt_s=localizer.data.max_dt_s)
         recording = matching_recording(seq, localizer.data)
@@ -606,7 +617,7 @@ def evaluate(
                     "limit": limit, "left_out": left_out,
                     "with_depth": sum(bool(f.depth) for f in frames)},
         "negatives_dir": None if neg_root is None else str(neg_root.resolve()),
-        "map": map_info(data),
+        "map": localizer.info() if isinstance(localizer, MapSet) else map_info(data),
         "config": dataclasses.asdict(localizer.config),
         "query_camera": localizer.camera.name,
         "thresholds": {

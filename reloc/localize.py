@@ -157,6 +157,8 @@ class Localization:
     # for drawing: query keypoints (N,2) raw px and inlier (query_idx, map_row) pairs
     query_keypoints_px: np.ndarray | None = None
     inlier_pairs: np.ndarray | None = None
+    inlier_points_world: np.ndarray | None = None  # (P, 3) float32 map points of inlier_pairs
+    shard: str | None = None  # the map set's shard of the best view (None: a single map)
 
     @property
     def localized(self) -> bool:
@@ -225,6 +227,7 @@ class _Verified:
     cand: Candidate  # with all its ratio-tested matches
     hypothesis_inliers: int
     result: LocalMapResult
+    owner: Localizer  # whose map the candidate is a frame of
 
 
 class _Stopwatch:
@@ -252,49 +255,68 @@ class Localizer:
         self.config = config or LocalizeConfig()
         self.camera = camera or data.camera
         self.retriever = Retriever(data, self.config.retrieval)
+        self.shard: str | None = None  # the map's name in a ``reloc.mapset.MapSet``
 
     def frame_info(self, f: int) -> dict[str, Any]:
         fr = self.data.frames
-        return {"index": int(fr.index[f]), "timestamp": float(fr.timestamp_s[f]),
+        info = {"index": int(fr.index[f]), "timestamp": float(fr.timestamp_s[f]),
                 "rgb": fr.rgb[f], "map_frame": int(f),
                 "recording": self.data.recordings[int(fr.recording[f])].name}
+        if self.shard is not None:
+            info["shard"] = self.shard
+        return info
 
     # ------------------------------------------------------------------ the pipeline
 
     def localize(self, query: QueryInput) -> Localization:
-        cfg = self.config
         watch = _Stopwatch()
         feats = self.extract(query.image)
         watch.lap("extract")
+        cands = self.retrieve(feats) if len(feats) >= self.config.min_keypoints else []
+        watch.lap("retrieve")
+        return self.conclude(query, feats, [(self, c) for c in cands], watch)
+
+    def conclude(self, query: QueryInput, feats: QueryFeatures,
+                 owned: list[tuple[Localizer, Candidate]], watch: _Stopwatch) -> Localization:
+        """Stages 3-5 on retrieved candidates, best first, each with the Localizer that
+        owns its map (``self`` for its own; the shards of a ``reloc.mapset.MapSet``, which
+        share ``self``'s config and camera). The best view's owner answers."""
+        cfg = self.config
         n_kp = len(feats)
         if n_kp < cfg.min_keypoints:
             return self._answer(query, watch, STATUS_NO_MATCH,
                                 f"too few features ({n_kp} < {cfg.min_keypoints})",
                                 n_keypoints=n_kp)
-        cands = self.retrieve(feats)
-        watch.lap("retrieve")
-        base: dict[str, Any] = {"n_keypoints": n_kp, "n_candidates": len(cands),
+        base: dict[str, Any] = {"n_keypoints": n_kp, "n_candidates": len(owned),
                                 "query_keypoints_px": feats.keypoints[:, :2]}
-        if not cands:
+        if not owned:
             return self._answer(query, watch, STATUS_NO_MATCH,
                                 "too few matches (no map frame shares a feature)", **base)
-        two_view: dict[int, Future] = {}
-        verified, reason = self.verify_candidates(feats, cands, watch, two_view)
+        two_view: dict[tuple[int, int], Future] = {}
+        verified, reason = self.verify_candidates(feats, owned, watch, two_view)
         base["n_verified"] = len(verified)
         if not verified or verified[-1].result.n_inliers < cfg.min_inliers:
             if verified:  # the one with most inliers is last
                 best = verified[-1]
-                base.update(self._best_view_fields(best, n_kp),
+                base.update(best.owner._best_view_fields(best, n_kp),
                             n_local_frames=best.result.n_frames,
                             position_std_m=best.result.position_std_m)
                 reason = (f"too few inliers (best view {best.result.n_inliers} < "
                           f"{cfg.min_inliers})")
+                return best.owner._answer(query, watch, STATUS_NO_MATCH, reason, **base)
             return self._answer(query, watch, STATUS_NO_MATCH, reason or "too few matches",
                                 **base)
         best = verified[-1]
+        return best.owner._pose_answer(query, feats, best, base, watch,
+                                       two_view.get((id(best.owner), best.cand.frame)))
+
+    def _pose_answer(self, query: QueryInput, feats: QueryFeatures, best: _Verified,
+                     base: dict[str, Any], watch: _Stopwatch, ahead: Future | None
+                     ) -> Localization:
+        """Stage 5 for the accepted best view (of this Localizer's map)."""
+        n_kp = len(feats)
         t_world_cam = cam_from_world_to_tum(best.result.R_cam_world, best.result.t_cam_world)
         watch.lap("verify")
-        ahead = two_view.get(best.cand.frame)
         hom, ess = ahead.result() if ahead is not None else self.relative_pose(feats, best.cand)
         inlier_pairs = best.result.inlier_pairs
         distance, source, centre = self.distance(query, feats, inlier_pairs, t_world_cam)
@@ -302,7 +324,7 @@ class Localizer:
         return self._answer(
             query, watch, STATUS_LOCALIZED, "", **base, **self._best_view_fields(best, n_kp),
             n_local_frames=best.result.n_frames,
-            accepted_by="local_map" if cfg.local_map else "best_view",
+            accepted_by="local_map" if self.config.local_map else "best_view",
             t_world_cam=t_world_cam,
             reproj_rmse_px=self._rmse(best.result, feats),
             position_std_m=best.result.position_std_m,
@@ -311,6 +333,8 @@ class Localizer:
                                              t_world_cam),
             distance_m=distance, distance_source=source, distance_centre_m=centre,
             inlier_pairs=inlier_pairs,
+            inlier_points_world=np.asarray(
+                self.data.features.points_world[inlier_pairs[:, 1]], np.float32),
         )
 
     # -------------------------------------------------------------------- the stages
@@ -336,31 +360,35 @@ class Localizer:
         return self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
                                     max_distance=cfg.max_distance, mutual=cfg.mutual)
 
-    def verify_candidates(self, feats: QueryFeatures, cands: list[Candidate],
-                          watch: _Stopwatch, two_view: dict[int, Future] | None = None
+    def verify_candidates(self, feats: QueryFeatures,
+                          owned: list[tuple[Localizer, Candidate]], watch: _Stopwatch,
+                          two_view: dict[tuple[int, int], Future] | None = None
                           ) -> tuple[list[_Verified], str | None]:
-        """Match and verify the candidates in vote order (see the module docstring).
-        Returns the verified ones, the one with most inliers last, and, when none could
-        be verified, why. With ``threads >= 2``, the first candidate's ``relative_pose``
-        starts in a worker thread; its future is put into ``two_view`` by frame."""
+        """Match and verify the candidates in vote order, each by its owner (see the module
+        docstring). Returns the verified ones, the one with most inliers last, and, when
+        none could be verified, why. With ``threads >= 2``, the first candidate's
+        ``relative_pose`` starts in a worker thread; its future is put into ``two_view``
+        by (id of the owner, frame)."""
         cfg = self.config
         out: list[_Verified] = []
         most_matches = 0
         reason = None
-        for i, cand in enumerate(cands):
-            m = self.match(feats, cand)
+        for i, (owner, cand) in enumerate(owned):
+            m = owner.match(feats, cand)
             watch.lap("match")
             if i == 0 and two_view is not None and cfg.threads >= 2 and m.n_matches:
-                two_view[m.frame] = background(self.relative_pose, feats, m)
+                two_view[(id(owner), m.frame)] = background(owner.relative_pose, feats, m)
             if cfg.min_match_ratio > 0 and m.n_matches / len(feats) < cfg.min_match_ratio:
                 reason = (f"match ratio {m.n_matches / len(feats):.2f} below "
                           f"{cfg.min_match_ratio:.2f}")
                 continue
-            near = self.hypothesis_matches(m)
+            near = owner.hypothesis_matches(m)
             most_matches = max(most_matches, near.n_matches)
             if near.n_matches < cfg.min_matches:
                 continue
-            v = self.verify(feats, m, near, known=[o.result for o in out])
+            # poses of other shards are not compared: their world frames may differ
+            v = owner.verify(feats, m, near,
+                             known=[o.result for o in out if o.owner is owner])
             watch.lap("verify")
             if v is None:
                 reason = reason or "too few inliers (no candidate gave a PnP pose)"
@@ -404,14 +432,14 @@ class Localizer:
         if not cfg.local_map:
             inl = np.ones(len(seed), bool)
             res = LocalMapResult(hyp.R_cam_world, hyp.t_cam_world, seed[:, :2], inl, 1)
-            return _Verified(cand, hyp.n_inliers, res)
+            return _Verified(cand, hyp.n_inliers, res, self)
         frames = localmap.local_frames(self.data, hyp.t_world_cam, cand.frame,
                                        max_frames=cfg.local_map_frames)
         res = localmap.verify(feats, self.data, frames, seed, hyp.R_cam_world, hyp.t_cam_world,
                               K, (self.camera.width, self.camera.height),
                               radii_px=cfg.search_radii_px, max_distance=cfg.max_distance,
                               inlier_px=cfg.pnp_ransac_px)
-        return _Verified(cand, hyp.n_inliers, res)
+        return _Verified(cand, hyp.n_inliers, res, self)
 
     def relative_pose(self, feats: QueryFeatures, cand: Candidate
                       ) -> tuple[RelativePose | None, RelativePose | None]:
@@ -470,7 +498,8 @@ class Localizer:
     def _answer(self, query: QueryInput, watch: _Stopwatch, status: str, reason: str,
                 **kw: Any) -> Localization:
         res = Localization(status=status, reason=reason, image=query.name,
-                           timestamp_s=query.timestamp_s, timings_ms=watch.timings(), **kw)
+                           timestamp_s=query.timestamp_s, timings_ms=watch.timings(),
+                           shard=self.shard if "best_frame" in kw else None, **kw)
         if query.gt_t_world_cam is not None and res.best_frame is not None:
             res.gt = self._gt_block(res, query.gt_t_world_cam)
         return res

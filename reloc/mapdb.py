@@ -683,7 +683,11 @@ def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> Ma
 
 def map_summary(path: str | Path) -> dict[str, Any]:
     """A JSON-ready description of a map (for ``reloc info``)."""
-    data = read_map(path, load_index=True)
+    return data_summary(read_map(path, load_index=True), path)
+
+
+def data_summary(data: MapData, path: str | Path) -> dict[str, Any]:
+    """``map_summary`` of a map read from ``path``."""
     counts = np.diff(data.feature_offsets)
     return {
         "path": str(path),
