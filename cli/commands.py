@@ -124,19 +124,35 @@ def config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inlier
               "ivf (approximate, fast) or flat (exhaustive search of all descriptors).")
 @click.option("--jobs", type=click.IntRange(min=1, max=256), default=None,
               help="Worker processes for feature extraction [default: number of cores].")
+@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
+              help="Extract features on a Dask cluster: a scheduler address "
+              "(tcp://host:8786) or local:N worker processes [default: $RELOC_SCHEDULER, "
+              "else --jobs on this machine]. Needs reloc[distributed].")
+@click.option("--send-images", is_flag=True,
+              help="With --scheduler: send the image bytes to the workers instead of "
+              "letting them read the same paths (no shared storage).")
+@click.option("--shards", is_flag=True,
+              help="One map per SEQUENCE_DIR (NAME.h5) into the folder -o, a map set.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing map.")
 @verbosity_options
 def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, features, levels,
                   scale_factor, fast_threshold, detector, min_fast_threshold, holdout_every,
-                  holdout_offset, range_text, stride, max_dt, index_kind, jobs, overwrite):
+                  holdout_offset, range_text, stride, max_dt, index_kind, jobs, scheduler,
+                  send_images, shards, overwrite):
     """Build a map of SEQUENCE_DIR... (TUM RGB-D sequence folders, one recording each, in
-    one world frame) into one HDF5 file."""
-    from reloc.build import build_map, default_jobs, parse_range
+    one world frame) into one HDF5 file, or with --shards one file each into a folder."""
+    from reloc.build import build_map, build_shards, default_jobs, parse_range
+    from reloc.distributed import resolve_scheduler
     from reloc.features import OrbConfig
 
     ctx = click.get_current_context()
     if output is None and append_to is None:
         raise click.UsageError("Missing option '-o' / '--output' (or --append-to MAP).")
+    scheduler = resolve_scheduler(scheduler)
+    if send_images and scheduler is None:
+        raise click.UsageError("--send-images needs --scheduler (or $RELOC_SCHEDULER)")
+    if shards and (append_to is not None or output is None):
+        raise click.UsageError("--shards writes a new folder -o DIR; it cannot --append-to")
     if poses_files and len(poses_files) != len(sequence_dirs):
         raise click.BadParameter(f"given {len(poses_files)} times for {len(sequence_dirs)} "
                                  "sequence folders (once per folder, in order)",
@@ -166,18 +182,30 @@ def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, feature
     orb = OrbConfig(n_features=features, n_levels=levels, scale_factor=scale_factor,
                     fast_threshold=fast_threshold, detector=detector,
                     min_fast_threshold=min_fast_threshold)
+    common = dict(camera=camera, holdout_every=holdout_every or 0,
+                  holdout_offset=holdout_offset, range_s=range_s, stride=stride,
+                  max_dt_s=max_dt, overwrite=overwrite, jobs=jobs or default_jobs(),
+                  index=index_kind, scheduler=scheduler, send_images=send_images)
     with progress_bar(not _quiet(), desc="build-map") as wrap:
-        report = build_map(
-            list(sequence_dirs), output, camera=camera,
-            orb=orb if orb_given or append_to is None else None,
-            holdout_every=holdout_every or 0,
-            holdout_offset=holdout_offset, range_s=range_s, stride=stride, max_dt_s=max_dt,
-            overwrite=overwrite,
-            jobs=jobs or default_jobs(), index=index_kind, progress=wrap,
-            poses=list(poses_files) if poses_files else None, append_to=append_to,
-        )
+        if shards:
+            reports = build_shards(list(sequence_dirs), output, orb=orb, progress=wrap,
+                                   poses=list(poses_files) if poses_files else None,
+                                   **common)
+        else:
+            reports = [build_map(
+                list(sequence_dirs), output,
+                orb=orb if orb_given or append_to is None else None, progress=wrap,
+                poses=list(poses_files) if poses_files else None, append_to=append_to,
+                **common)]
     if _quiet():
         return
+    if shards:
+        click.echo(f"map set      {output} ({len(reports)} shards)")
+    for report in reports:
+        _print_build_report(report)
+
+
+def _print_build_report(report) -> None:
     skipped = ", ".join(f"{v} {_SKIP_WORDS.get(k, k.replace('_', ' '))}"
                         for k, v in report.skipped.items() if v)
     click.echo(f"map          {report.path}"
@@ -194,6 +222,11 @@ def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, feature
     click.echo(f"camera       {report.camera}; index {report.index_kind}")
     click.echo(f"size         {human_bytes(report.size_bytes)}")
     click.echo(f"time         {report.seconds:.1f} s")
+    peaks = report.peak_rss_bytes
+    if peaks.get("workers"):
+        click.echo(f"memory       peak {human_bytes(peaks['client'])} here, "
+                   f"{human_bytes(max(peaks['workers'].values()))} per worker (most of "
+                   f"{len(peaks['workers'])})")
 
 
 _SKIP_WORDS = {"no_pose_outside_trajectory": "without a pose: outside the trajectory",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import click
@@ -82,12 +83,17 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @click.option("--overwrite", is_flag=True, help="Replace an existing report folder.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Parallel queries (threads); the results are the same.")
+@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
+              help="Query the map's shards on a Dask cluster (workers keep them loaded): "
+              "a scheduler address or local:N [default: $RELOC_SCHEDULER, else here]. "
+              "Needs reloc[distributed].")
 @verbosity_options
 def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, camera, max_dt,
-                 as_json, no_plots, overwrite, jobs, **kwargs):
+                 as_json, no_plots, overwrite, jobs, scheduler, **kwargs):
     """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
     frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
     from reloc.camera import resolve_camera
+    from reloc.distributed import connect, resolve_scheduler
     from reloc.evaluation import evaluate
     from reloc.report import check_report_dir, summary_json, write_report
 
@@ -95,10 +101,13 @@ def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, ca
     output = output or Path(f"reloc-report-{Path(sequence_dir).resolve().name}")
     check_report_dir(output, overwrite)  # fail before the long part
     cam = resolve_camera(camera) if camera else None
-    with progress_bar(not _quiet(), desc="evaluate") as wrap:
+    scheduler = resolve_scheduler(scheduler)
+    with contextlib.ExitStack() as stack:
+        client = None if scheduler is None else stack.enter_context(connect(scheduler))
+        wrap = stack.enter_context(progress_bar(not _quiet(), desc="evaluate"))
         result = evaluate(sequence_dir, map_path, config=config, every=every, limit=limit,
                           negatives_dir=negatives_dir, progress=wrap, max_dt_s=max_dt,
-                          camera=cam, jobs=jobs)
+                          camera=cam, jobs=jobs, client=client)
     write_report(result, output, overwrite=overwrite, plots=not no_plots)
     if as_json:
         click.echo(summary_json(result), nl=False)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -134,18 +135,22 @@ def format_human(d: dict) -> str:
               help="Write query and best view side by side with the 20 best inlier matches.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Parallel queries (threads).")
+@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
+              help="Query the map's shards on a Dask cluster (workers keep them loaded): "
+              "a scheduler address or local:N [default: $RELOC_SCHEDULER, else here]. "
+              "Needs reloc[distributed].")
 @verbosity_options
 def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutual, min_matches,
               min_inliers, min_match_ratio, ransac_px, depth_path, groundtruth, as_json, draw,
-              jobs):
+              jobs, scheduler):
     """Localize IMAGES (files, folders, or - for paths on stdin) against a map.
 
     Exit code for a single image: 0 localized, 3 no match found; 2 bad input.
     With several images: 0 when all were processed.
     """
     from reloc.camera import resolve_camera
-    from reloc.mapset import MapSet, load_map
-    from reloc.query import QueryRunner
+    from reloc.distributed import connect, resolve_scheduler
+    from reloc.mapset import load_map
 
     if not images and from_list is None:
         raise click.UsageError("give at least one IMAGE, a folder, - (stdin) or --from-list")
@@ -156,7 +161,18 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
     config = config_from_options(retrieval, top_k, ratio, mutual, min_matches, min_inliers,
                                  min_match_ratio, ransac_px)
     cam = resolve_camera(camera) if camera else None
-    localizer = load_map(map_path, config, cam)
+    scheduler = resolve_scheduler(scheduler)
+    with contextlib.ExitStack() as stack:
+        client = None if scheduler is None else stack.enter_context(connect(scheduler))
+        _run_queries(load_map(map_path, config, cam, client), cam, images, from_list,
+                     single, depth_path, groundtruth, as_json, draw, jobs)
+
+
+def _run_queries(localizer, cam, images, from_list, single, depth_path, groundtruth, as_json,
+                 draw, jobs) -> None:
+    from reloc.mapset import MapSet
+    from reloc.query import QueryRunner
+
     cameras = {r.camera for r in localizer.data.recordings}
     if cam is None and len(cameras) > 1:
         logging.getLogger("reloc.cli").warning(

@@ -47,16 +47,19 @@ class FrameSpec(NamedTuple):
 
 
 def frame_arrays(
-    root: Path, spec: FrameSpec, camera: Camera, orb: OrbConfig
+    root: Path, spec: FrameSpec, camera: Camera, orb: OrbConfig,
+    blobs: tuple[bytes, bytes] | None = None,
 ) -> FrameArrays:
     """ORB features, undistorted keypoints, depths and 3D points of one frame.
 
-    Raises ``reloc.errors.ImageError`` for an unreadable image or one that does not
-    fit the camera.
+    blobs: the bytes of its colour and depth files, read elsewhere (else read from
+    ``root``). Raises ``reloc.errors.ImageError`` for an unreadable image or one that
+    does not fit the camera.
     """
     size = (camera.width, camera.height)
-    gray = read_gray(root / spec.rgb, expected_size=size)
-    depth_raw = read_depth(root / spec.depth, expected_size=size)
+    rgb_bytes, depth_bytes = blobs if blobs is not None else (None, None)
+    gray = read_gray(root / spec.rgb, expected_size=size, data=rgb_bytes)
+    depth_raw = read_depth(root / spec.depth, expected_size=size, data=depth_bytes)
     keypoints, descriptors = extract(gray, orb)
     undist = camera.undistort_points(keypoints[:, :2]).astype(np.float32)
     depth_m = sample_depth_m(depth_raw, keypoints[:, :2], camera.depth_scale)
@@ -73,10 +76,12 @@ def frame_arrays(
 
 
 def run_chunk(
-    root: Path, camera: Camera, orb: OrbConfig, specs: list[FrameSpec]
+    root: Path, camera: Camera, orb: OrbConfig, specs: list[FrameSpec],
+    blobs: list[tuple[bytes, bytes]] | None = None,
 ) -> list[FrameArrays]:
     """``frame_arrays`` of consecutive frames (one task of a worker process)."""
-    return [frame_arrays(root, spec, camera, orb) for spec in specs]
+    return [frame_arrays(root, spec, camera, orb, None if blobs is None else blobs[i])
+            for i, spec in enumerate(specs)]
 
 
 def ready() -> int:

@@ -27,6 +27,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,6 +40,7 @@ from reloc._buildworker import (
     worker_init,
 )
 from reloc.camera import Camera, resolve_camera
+from reloc.distributed import peak_rss_bytes
 from reloc.errors import MapError, SequenceError
 from reloc.features import OrbConfig
 from reloc.mapdb import (
@@ -76,6 +78,9 @@ class BuildReport:
     # n_mapped, n_heldout, skipped (by reason)
     recordings: list[dict] = field(default_factory=list)
     n_recordings_kept: int = 0  # recordings of the map appended to
+    # peak resident memory in bytes: "client" (this process), "workers" (Dask worker
+    # address -> bytes; empty without a scheduler)
+    peak_rss_bytes: dict[str, Any] = field(default_factory=dict)
 
 
 def frame_spec(frame: Frame) -> FrameSpec:
@@ -392,6 +397,8 @@ def build_map(
     progress: Callable[[Iterable], Iterable] | None = None,
     poses: str | Path | list[str | Path | None] | None = None,
     append_to: str | Path | None = None,
+    scheduler: Any = None,
+    send_images: bool = False,
 ) -> BuildReport:
     """Build a map of ``sequence_dir`` (one folder or a list: one recording each) and
     write it atomically to ``output``.
@@ -409,7 +416,10 @@ def build_map(
     they are, the index is rebuilt over all); ``output`` None writes it in place.
     orb: None = ``OrbConfig()``, or the map's settings when appending (given settings
     must equal them). jobs: processes extracting features (1 = this one; the result
-    is identical). progress: optional wrapper of the frame iterator (e.g. tqdm).
+    is identical). scheduler: extract on a Dask cluster instead (``reloc.distributed.
+    connect``: an address, ``local:N`` or a Client; ``jobs`` is then ignored), the
+    workers reading the images from the same paths, or, with ``send_images``, getting
+    their bytes from this process. progress: optional wrapper of the frame iterator.
     Returns a ``BuildReport``; raises a ``RelocError`` before writing anything.
     """
     t0 = time.perf_counter()
@@ -443,8 +453,9 @@ def build_map(
                                holdout_every=holdout_every, holdout_offset=holdout_offset)
     target = check_target(output, overwrite)
     # start the workers first: they start up while this process reads the sequence
-    early = min(jobs, sum(_listed_frames(r) for r in roots))
+    early = min(jobs, sum(_listed_frames(r) for r in roots)) if scheduler is None else 0
     pool = _start_pool(early) if early > 1 else None
+    worker_peaks: dict[str, int] = {}
     try:
         recs: list[_Recorded] = []
         for root, pose_file in zip(roots, pose_files, strict=True):
@@ -470,8 +481,17 @@ def build_map(
             _stop_pool(pool)
             pool = None
         t_read = time.perf_counter()
-        parts = _run([(r.seq.root, r.camera, [frame_spec(fr) for fr in r.mapped])
-                      for r in recs], orb, pool, early, progress)
+        groups = [(r.seq.root, r.camera, [frame_spec(fr) for fr in r.mapped]) for r in recs]
+        if scheduler is None:
+            parts = _run(groups, orb, pool, early, progress)
+        else:
+            from reloc import distributed
+
+            with distributed.connect(scheduler) as client:
+                jobs = distributed.n_workers(client)
+                parts = distributed.extract(groups, orb, client, send_images=send_images,
+                                            progress=progress, chunks=_chunks)
+                worker_peaks = distributed.worker_peak_rss(client)
     except BaseException:
         if pool is not None:
             _stop_pool(pool)
@@ -514,6 +534,7 @@ def build_map(
                    "index": t_index - t_extract, "write": t_end - t_index},
         recordings=[_recording_report(r) for r in recs],
         n_recordings_kept=0 if old is None else len(old.recordings),
+        peak_rss_bytes={"client": peak_rss_bytes(), "workers": worker_peaks},
     )
     logger.info("built %s: %d frames mapped, %d held out in %.1f s", target, report.n_mapped,
                 report.n_heldout, report.seconds)
@@ -563,3 +584,65 @@ def _assemble(old: MapData | None, recs: list[_Recorded], parts: list[FrameArray
         holdout_offset=old.holdout_offset if old is not None else holdout_offset,
         build=build_info, recordings=recordings,
     )
+
+
+def build_shards(
+    sequence_dirs: list[str | Path],
+    out_dir: str | Path,
+    *,
+    overwrite: bool = False,
+    scheduler: Any = None,
+    poses: list[str | Path | None] | None = None,
+    progress: Callable[[Iterable], Iterable] | None = None,
+    **kwargs: Any,
+) -> list[BuildReport]:
+    """One map per recording (``NAME.h5``, NAME the folder's name) into the folder
+    ``out_dir``, a map set (``reloc.mapset``). The other options are ``build_map``'s.
+
+    With a scheduler the recordings are built at once, one client thread each sharing
+    the cluster; without, one after the other. Each shard is written atomically into a
+    hidden sibling folder, which replaces ``out_dir`` when every shard is complete
+    (``reloc.fsutil.swap_into_place``), so ``out_dir`` never holds part of a set.
+    """
+    import shutil
+    import tempfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    from reloc.fsutil import swap_into_place
+
+    roots = [Path(p) for p in sequence_dirs]
+    names = [r.resolve().name for r in roots]
+    if len(set(names)) != len(names):
+        raise SequenceError("two recordings have the same folder name (a shard's name)",
+                            where=next(r for r, n in zip(roots, names, strict=True)
+                                       if names.count(n) > 1))
+    pose_files = list(poses) if poses is not None else [None] * len(roots)
+    if len(pose_files) != len(roots):
+        raise ValueError(f"{len(pose_files)} poses files for {len(roots)} sequence folders")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not (overwrite and out_dir.is_dir()):
+        raise MapError("exists" if out_dir.is_dir() else "exists and is not a folder",
+                       where=out_dir, hint="pass --overwrite to replace a map set folder")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    try:
+        def one(i: int, client: Any, wrap: Callable | None) -> BuildReport:
+            return build_map(roots[i], tmp / f"{names[i]}.h5", scheduler=client,
+                             poses=pose_files[i], progress=wrap, **kwargs)
+
+        if scheduler is None:
+            reports = [one(i, None, progress) for i in range(len(roots))]
+        else:
+            from reloc import distributed
+
+            with distributed.connect(scheduler) as client, \
+                    ThreadPoolExecutor(max_workers=len(roots)) as pool:
+                futures = [pool.submit(one, i, client, None) for i in range(len(roots))]
+                reports = [f.result() for f in futures]
+        swap_into_place(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    for r in reports:
+        r.path = out_dir / r.path.name
+    return reports

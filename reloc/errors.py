@@ -49,3 +49,7 @@ class MapError(RelocError):
 
 class EvaluationError(RelocError):
     """An evaluation cannot be run (no queries, no ground truth, ...)."""
+
+
+class SchedulerError(RelocError):
+    """A Dask scheduler cannot be used: dask missing, unreachable, or a worker lost."""

@@ -535,6 +535,7 @@ def evaluate(
     max_dt_s: float | None = None,
     camera: Camera | None = None,
     jobs: int = 1,
+    client: Any = None,
 ) -> EvaluationResult:
     """Localize the query frames of ``sequence_dir`` (and the negatives) and measure.
 
@@ -548,7 +549,9 @@ def evaluate(
     map's (only with a map path; default: the camera of the map's recording of
     ``sequence_dir``, else the map's first). jobs: queries run at once in threads
     (OpenCV and faiss release the GIL; the results are the same and in the same order).
-    Raises EvaluationError (or another RelocError) for bad input.
+    client: a ``distributed.Client`` whose workers query the map's shards (with a map
+    path; ``reloc.distributed``). Raises EvaluationError (or another RelocError) for
+    bad input.
     """
     t_start = time.perf_counter()
     if every < 1:
@@ -578,7 +581,7 @@ def evaluate(
     else:
         # the folder first: a typo in it should not wait for the map to load
         seq = load_sequence(sequence_dir, max_dt_s=max_dt_s or DEFAULT_MAX_DT_S)
-        localizer = load_map(map_path_or_localizer, config, camera)
+        localizer = load_map(map_path_or_localizer, config, camera, client)
         if max_dt_s is None and localizer.data.max_dt_s != seq.max_dt_s:
             seq = load_sequence(sequence_dir, max_dt_s=localizer.data.max_dt_s)
         recording = matching_recording(seq, localizer.data)

@@ -117,14 +117,25 @@ def _decode(buf: np.ndarray, flags: int, path: Path, what: str = "image") -> np.
     return img
 
 
-def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
+def _buffer(path: Path, data: bytes | None) -> np.ndarray:
+    """The bytes of an image file: ``data`` when given (read elsewhere), else the file's."""
+    if data is None:
+        return _read_bytes(path)
+    if not data:
+        raise ImageError("empty file (0 bytes)", where=path)
+    return np.frombuffer(data, dtype=np.uint8)
+
+
+def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None,
+              data: bytes | None = None) -> np.ndarray:
     """Read an image file as uint8 grayscale (H, W).
 
     expected_size: (width, height) the camera model needs; a mismatch is an error.
-    16-bit colour images are scaled to 8 bits.
+    16-bit colour images are scaled to 8 bits. data: the file's bytes, read elsewhere
+    (``path`` then only names it in errors).
     """
     path = Path(path)
-    img = _decode(_read_bytes(path), cv2.IMREAD_UNCHANGED, path)
+    img = _decode(_buffer(path, data), cv2.IMREAD_UNCHANGED, path)
     if img.dtype == np.uint16:
         img = (img / 257.0).round().astype(np.uint8)
     elif img.dtype != np.uint8:
@@ -148,10 +159,12 @@ def read_color(path: str | Path) -> np.ndarray:
     return _decode(_read_bytes(path), cv2.IMREAD_COLOR, path)
 
 
-def read_depth(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
-    """Read a 16-bit single-channel depth PNG as uint16 (H, W)."""
+def read_depth(path: str | Path, expected_size: tuple[int, int] | None = None,
+               data: bytes | None = None) -> np.ndarray:
+    """Read a 16-bit single-channel depth PNG as uint16 (H, W) (``data``: as for
+    ``read_gray``)."""
     path = Path(path)
-    img = _decode(_read_bytes(path), cv2.IMREAD_UNCHANGED, path, what="depth image")
+    img = _decode(_buffer(path, data), cv2.IMREAD_UNCHANGED, path, what="depth image")
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
     if img.ndim != 2:

@@ -250,11 +250,13 @@ class Localizer:
     """Holds a map (and its retrieval index) and localizes query images against it."""
 
     def __init__(self, data: MapData, config: LocalizeConfig | None = None,
-                 camera: Camera | None = None):
+                 camera: Camera | None = None, *, retrieval: bool = True):
+        """retrieval False: no index is loaded (a client that extracts features and
+        leaves retrieval to the Dask workers holding the map, ``reloc.distributed``)."""
         self.data = data
         self.config = config or LocalizeConfig()
         self.camera = camera or data.camera
-        self.retriever = Retriever(data, self.config.retrieval)
+        self.retriever = Retriever(data, self.config.retrieval) if retrieval else None
         self.shard: str | None = None  # the map's name in a ``reloc.mapset.MapSet``
 
     def frame_info(self, f: int) -> dict[str, Any]:
@@ -350,6 +352,7 @@ class Localizer:
     def retrieve(self, feats: QueryFeatures) -> list[Candidate]:
         """The top-K candidate views, most votes first."""
         cfg = self.config
+        assert self.retriever is not None, "a Localizer without retrieval"
         return self.retriever.rank(feats.descriptors, top_k=cfg.top_k, ratio=cfg.ratio,
                                    max_distance=cfg.max_distance, knn=cfg.knn,
                                    mutual=cfg.mutual)
@@ -357,6 +360,7 @@ class Localizer:
     def match(self, feats: QueryFeatures, cand: Candidate) -> Candidate:
         """A candidate with its full ratio-tested matches (all its descriptors)."""
         cfg = self.config
+        assert self.retriever is not None, "a Localizer without retrieval"
         return self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
                                     max_distance=cfg.max_distance, mutual=cfg.mutual)
 

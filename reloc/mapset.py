@@ -235,8 +235,13 @@ def load_map_set(path: str | Path, config: LocalizeConfig | None = None,
 
 
 def load_map(path: str | Path, config: LocalizeConfig | None = None,
-             camera: Camera | None = None) -> Localizer | MapSet:
-    """A map file's ``Localizer``, or a map set's ``MapSet`` (``is_map_set``)."""
+             camera: Camera | None = None, client: Any = None) -> Localizer | MapSet:
+    """A map file's ``Localizer``, or a map set's ``MapSet`` (``is_map_set``); with a
+    ``distributed.Client``, a ``reloc.distributed.ShardClient`` of either."""
+    if client is not None:
+        from reloc.distributed import shard_client
+
+        return shard_client(path, client, config, camera)
     if is_map_set(path):
         return load_map_set(path, config, camera)
     return load_localizer(path, config, camera)
