@@ -24,6 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.bench_build import _load
 from benchmarks.common import (
     RESULTS_DIR,
     configure_process,
@@ -33,13 +34,6 @@ from benchmarks.common import (
     shared_data_dir,
     write_json,
 )
-
-
-def _load() -> float:
-    try:
-        return os.getloadavg()[0]
-    except (AttributeError, OSError):
-        return float("nan")
 
 
 def _latencies(localizer, queries) -> tuple[list[float], int, list[dict]]:

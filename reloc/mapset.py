@@ -70,8 +70,9 @@ def shard_paths(path: str | Path) -> list[Path]:
         if len(seen) != len(maps):
             raise MapError("map set manifest lists a map twice", where=path)
     if not maps:
-        raise MapError("map set holds no map files (*.h5)", where=path,
-                       hint="build shards with reloc build-map ... --shards")
+        raise MapError("is a folder holding no map files (*.h5): neither a map nor a map set"
+                       if path.is_dir() else "map set manifest lists no maps", where=path,
+                       hint="build a map, or shards with reloc build-map ... --shards")
     return maps
 
 

@@ -202,6 +202,19 @@ def test_evaluate_on_workers_survives_a_killed_worker(client, fr1_map, fr1_dir):
         assert remote[k] == local[k], k
 
 
+def test_cli_evaluate_on_workers_equals_the_local_one(client, fr1_map, fr1_dir, tmp_path):
+    local = evaluate(fr1_dir, fr1_map, every=9, limit=6).summary
+    res = run_cli("evaluate", str(fr1_dir), "--map", str(fr1_map), "--every", "9", "--limit",
+                  "6", "--json", "--no-plots", "-o", str(tmp_path / "rep"), "--scheduler",
+                  client.scheduler.address)
+    assert res.exit_code == 0, res.output
+    remote = json.loads(res.stdout)
+    assert remote["n_queries"] == local["n_queries"] == 6
+    for k in ("n_localized", "trans_err_m", "rot_err_deg"):
+        assert remote[k] == local[k], k
+    assert remote["map"]["n_shards"] == 1
+
+
 def test_build_survives_a_killed_worker(client, fr1_dir, tmp_path):
     a = build_map(fr1_dir, tmp_path / "a.h5", range_s=(0, 2), jobs=1, index="none")
     killer = _kill_a_worker_when_busy(client, after_s=0.1)
@@ -224,3 +237,10 @@ def test_without_dask_scheduler_is_a_one_line_error(synth_dir, tmp_path, monkeyp
     assert not (tmp_path / "m.h5").exists()
     res = run_cli("build-map", str(synth_dir), "-o", str(tmp_path / "m.h5"), "--send-images")
     assert res.exit_code == 2 and "--send-images needs --scheduler" in res.output
+
+
+def test_a_bad_local_cluster_size_is_a_one_line_error(synth_dir, tmp_path):
+    res = run_cli("build-map", str(synth_dir), "-o", str(tmp_path / "m.h5"),
+                  "--scheduler", "local:0")
+    assert_one_line_error(res, "local:0", "N >= 1")
+    assert not (tmp_path / "m.h5").exists()
