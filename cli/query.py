@@ -162,6 +162,8 @@ def query_cmd(images, map_path, from_list, camera, retrieval, top_k, ratio, mutu
                                  min_match_ratio, ransac_px)
     cam = resolve_camera(camera) if camera else None
     scheduler = resolve_scheduler(scheduler)
+    if draw and scheduler is not None:
+        raise click.UsageError("--draw reads the map here; it cannot be used with --scheduler")
     with contextlib.ExitStack() as stack:
         client = None if scheduler is None else stack.enter_context(connect(scheduler))
         _run_queries(load_map(map_path, config, cam, client), cam, images, from_list,

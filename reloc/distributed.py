@@ -9,9 +9,10 @@ workers read the images from shared storage (the paths the client sees) or, with
 ``send_images``, get their bytes from the client. The per-frame code is the local
 build's, so the map is the same.
 
-Query: ``ShardClient`` sends a query's features to every shard; a worker keeps each
-shard's ``Localizer`` loaded (memory-mapped) between tasks (``_LOCALIZERS``), runs the
-shard's stages 2-5 and returns its answer; the client keeps the answer with most inliers.
+Query: ``ShardClient`` has the workers load the shards (the client never opens them)
+and sends a query's features to every shard; a worker keeps each shard's ``Localizer``
+loaded (memory-mapped) between tasks (``_LOCALIZERS``), runs the shard's stages 2-5 and
+returns its answer; the client keeps the answer with most inliers.
 A task whose worker dies is run again elsewhere (``retries``); one that still fails is
 reported as failed, never dropped.
 """
@@ -149,22 +150,35 @@ def extract(groups: list[tuple[Path, Any, list]], orb: Any, client: Any, *,
 
 # --------------------------------------------------------------------------- query
 
-# On a worker: the Localizers of the shards it was sent, by (path, config, camera), kept
-# between tasks (their arrays are memory maps of the shard files)
-_LOCALIZERS: dict[tuple[str, Any, str], Any] = {}
+# On a worker: the Localizers of the shards it was sent, by (path, config), and their
+# copies for other query cameras, by (path, config, camera); kept between tasks (their
+# arrays are memory maps of the shard files)
+_LOCALIZERS: dict[tuple, Any] = {}
 
 
-def _shard_localizer(path: str, shard: str, config: Any, camera: Any) -> Any:
-    import json
+def _shard_localizer(path: str, shard: str, config: Any, camera: Any = None) -> Any:
+    import copy
 
     from reloc.localize import load_localizer
 
-    key = (path, config, json.dumps(camera.to_dict(), sort_keys=True))
-    loc = _LOCALIZERS.get(key)
+    loc = _LOCALIZERS.get((path, config))
     if loc is None:
-        loc = _LOCALIZERS[key] = load_localizer(path, config, camera)
+        loc = _LOCALIZERS[(path, config)] = load_localizer(path, config)
         loc.shard = shard
-    return loc
+    if camera is None or camera == loc.camera:
+        return loc
+    key = (path, config, camera)
+    if key not in _LOCALIZERS:  # the same map and index, another query camera
+        _LOCALIZERS[key] = copy.copy(loc)
+        _LOCALIZERS[key].camera = camera
+    return _LOCALIZERS[key]
+
+
+def _shard_catalog(path: str, shard: str, config: Any) -> Any:
+    """Load a shard on this worker (integrity checked) and return its catalog."""
+    from reloc.mapset import catalog
+
+    return catalog(_shard_localizer(path, shard, config).data)
 
 
 def _shard_task(path: str, shard: str, config: Any, camera: Any, query: Any, feats: Any
@@ -189,23 +203,36 @@ def best_answer(answers: list) -> int:
 class ShardClient(MapSet):
     """A map set whose shards are queried on Dask workers (module docstring).
 
-    This process reads each shard's tables (memory-mapped, no index) for the
-    catalog and extracts the query's features; shard i is sent to worker i mod W
-    first (another if that one is lost)."""
+    The shard files are opened by the workers only: shard i is loaded (and its integrity
+    checked) on worker i mod W when the set is created, and sent there first (to another
+    worker if that one is lost). This process holds the shards' catalogs (frames, no
+    features; ``reloc.mapset.catalog``) and extracts the queries' features."""
 
     def __init__(self, paths: list[Path], client: Any, config: Any = None,
                  camera: Any = None, path: Path | None = None):
         from reloc.localize import LocalizeConfig, Localizer
-        from reloc.mapdb import read_map
+        from reloc.mapset import shard_name
 
         config = config or LocalizeConfig()
-        shards = [Localizer(read_map(p, load_index=False), config, camera,
-                            retrieval=False) for p in paths]
-        super().__init__(shards, paths, path)
         self.client = client
         self._resolved = [str(Path(p).resolve()) for p in paths]
         workers = sorted(client.scheduler_info()["workers"])
         self._home = [workers[i % len(workers)] for i in range(len(paths))]
+        futures = [client.submit(_shard_catalog, p, shard_name(Path(p)), config, pure=False,
+                                 retries=TASK_RETRIES, workers=[home],
+                                 allow_other_workers=True)
+                   for p, home in zip(self._resolved, self._home, strict=True)]
+        catalogs = self._gather(futures)
+        shards = [Localizer(c, config, camera, retrieval=False) for c in catalogs]
+        super().__init__(shards, paths, path)
+
+    def _gather(self, futures: list) -> list:
+        try:
+            return self.client.gather(futures)
+        except RelocError:
+            raise
+        except Exception as exc:  # KilledWorker, CommClosedError, ...
+            raise _failed(exc) from exc
 
     def localize(self, query: Any) -> Any:
         import dataclasses

@@ -10,12 +10,13 @@ of every shard's index, pools them by votes (ties: earlier shard first), keeps t
 overall and runs the remaining stages of ``Localizer.conclude``, each candidate matched
 and verified by the shard that owns it. The answer names the best view's shard
 (``best_frame.shard``); ``Localization.best_frame`` numbers the frames of the whole set
-(the shards' frames in order), as ``MapSet.data`` (a catalog: frames, held-out frames and
-recordings of all shards, no features) does.
+(the shards' frames in order), as ``MapSet.data`` (a ``catalog``: frames, held-out frames
+and recordings of all shards, no features) does.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -74,6 +75,12 @@ def shard_paths(path: str | Path) -> list[Path]:
                        if path.is_dir() else "map set manifest lists no maps", where=path,
                        hint="build a map, or shards with reloc build-map ... --shards")
     return maps
+
+
+def catalog(data: MapData) -> MapData:
+    """``data`` without its features and index (``feature_offsets`` kept): the frames,
+    held-out frames, recordings and settings, small enough to send between processes."""
+    return dataclasses.replace(data, features=Features.concatenate([]), index_blob=None)
 
 
 def write_manifest(path: str | Path, maps: list[str | Path]) -> Path:
@@ -155,27 +162,25 @@ class MapSet:
 
     @property
     def data(self) -> MapData:
-        """A catalog of the whole set: frames, held-out frames and recordings of every
-        shard (recording numbers over the set), the first shard's settings, no features."""
+        """A catalog of the whole set (``catalog``): frames, held-out frames and recordings
+        of every shard (recording numbers over the set), the first shard's settings."""
         if self._data is None:
             first = self.shards[0].data
-            recordings, frames, heldout = [], [], []
+            recordings: list = []
+            frames, heldout, counts = [], [], []
             for s in self.shards:
                 shift = len(recordings)
                 recordings += s.data.recordings
+                counts.append(np.diff(s.data.feature_offsets))
                 for src, dst in ((s.data.frames, frames), (s.data.heldout, heldout)):
                     dst.append(FrameTable(src.index, src.timestamp_s, src.rgb, src.depth,
                                           src.t_world_cam,
                                           np.asarray(src.recording, np.int32) + shift))
-            table = FrameTable.concatenate(frames)
-            self._data = MapData(
-                camera=first.camera, orb_config=first.orb_config, frames=table,
-                feature_offsets=np.zeros(len(table) + 1, np.int64),
-                features=Features.concatenate([]), heldout=FrameTable.concatenate(heldout),
-                sequence_dir=first.sequence_dir, sequence_name=first.sequence_name,
-                max_dt_s=first.max_dt_s, holdout_every=first.holdout_every,
-                holdout_offset=first.holdout_offset, path=self.path, recordings=recordings,
-                index_kind=first.index_kind)
+            self._data = catalog(dataclasses.replace(
+                first, frames=FrameTable.concatenate(frames),
+                heldout=FrameTable.concatenate(heldout), recordings=recordings, path=self.path,
+                feature_offsets=np.concatenate([[0], np.cumsum(np.concatenate(counts))]
+                                               ).astype(np.int64)))
         return self._data
 
     def owner(self, result: Localization) -> tuple[Localizer, int | None]:

@@ -167,9 +167,17 @@ def test_two_shards_on_workers_answer_from_the_right_shard(client, fr1_map, fr1_
     from reloc.errors import SchedulerError
 
     synth = build_map(synth_dir, tmp_path / "synth.h5", jobs=1)
-    remote = shard_client(write_manifest(tmp_path / "two.mapset.json", [synth.path, fr1_map]),
-                          client)
     local = load_localizer(fr1_map)
+
+    def no_reading_here(*args, **kwargs):
+        raise AssertionError("the client read a shard")
+
+    with monkeypatch.context() as m:  # only the workers open the shard files
+        m.setattr("reloc.mapdb.read_map", no_reading_here)
+        remote = shard_client(write_manifest(tmp_path / "two.mapset.json",
+                                             [synth.path, fr1_map]), client)
+    assert remote.data.n_frames == synth.n_mapped + local.data.n_frames
+    assert len(remote.shards[1].data.features) == 0
     remote.camera = local.camera  # the queries' camera (the set's first shard is synthetic)
     seq = load_sequence(fr1_dir)
     for i in local.data.heldout.index[::25]:
