@@ -9,7 +9,8 @@ The entry points (imported on first use, so ``import reloc`` stays light)::
     print(result.status, result.t_world_cam)  # tx ty tz qx qy qz qw (camera to world)
 
 ``reloc.evaluate(sequence_dir, map)`` measures a map on frames with ground truth;
-``LocalizeConfig`` and ``OrbConfig`` hold the settings of queries and of map building.
+``LocalizeConfig`` and ``OrbConfig`` hold the settings of queries and of map building;
+``reloc.load_map`` opens a map or a map set (``MapSet``, several maps queried as one).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from reloc.errors import (
     ImageError,
     MapError,
     RelocError,
+    SchedulerError,
     SequenceError,
 )
 
@@ -41,6 +43,7 @@ if TYPE_CHECKING:
         load_localizer,
         localize_image,
     )
+    from reloc.mapset import MapSet, load_map
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
@@ -51,6 +54,7 @@ _LAZY = {
     "Localization": "reloc.localize",
     "evaluate": "reloc.evaluation", "EvaluationResult": "reloc.evaluation",
     "OrbConfig": "reloc.features", "Camera": "reloc.camera",
+    "MapSet": "reloc.mapset", "load_map": "reloc.mapset",
 }
 
 
@@ -75,6 +79,8 @@ __all__ = [
     "Localizer",
     "LocalizeConfig",
     "Localization",
+    "load_map",
+    "MapSet",
     "evaluate",
     "EvaluationResult",
     "OrbConfig",
@@ -86,4 +92,5 @@ __all__ = [
     "CameraError",
     "MapError",
     "EvaluationError",
+    "SchedulerError",
 ]

@@ -557,14 +557,15 @@ def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,
     return Localizer(data, config, camera)
 
 
-def localize_image(image: str | Path | np.ndarray, localizer: Localizer | str | Path, *,
+def localize_image(image: str | Path | np.ndarray, localizer: Any, *,
                    config: LocalizeConfig | None = None, depth: str | Path | None = None,
                    gt_t_world_cam: np.ndarray | None = None) -> Localization:
     """Localize one image against a map: the whole ``reloc query`` pipeline.
 
     image: a file path (read as gray, checked against the camera's size) or a uint8
-    array (gray or BGR); localizer: a ``Localizer`` or a map path (loaded with
-    ``config``; load it once with ``load_localizer`` for many images); depth: the
+    array (gray or BGR); localizer: a ``Localizer`` or ``reloc.mapset.MapSet``, or the
+    path of a map or map set (loaded with ``config``; load it once with
+    ``load_localizer`` or ``reloc.load_map`` for many images); depth: the
     query's depth PNG, for the distance to the scene; gt_t_world_cam: the true pose
     (7,), for the errors in ``Localization.gt``. Returns the ``Localization``
     (``status`` "localized" or "no_match", ``t_world_cam`` tx ty tz qx qy qz qw).
@@ -573,8 +574,10 @@ def localize_image(image: str | Path | np.ndarray, localizer: Localizer | str | 
     from reloc.images import read_depth, read_gray
     from reloc.query import timestamp_from_name
 
-    if not isinstance(localizer, Localizer):
-        localizer = load_localizer(localizer, config)
+    if isinstance(localizer, (str, Path)):
+        from reloc.mapset import load_map
+
+        localizer = load_map(localizer, config)
     elif config is not None and config != localizer.config:
         raise ValueError("config differs from the given Localizer's config")
     size = (localizer.camera.width, localizer.camera.height)

@@ -138,3 +138,44 @@ def test_bad_manifests_are_one_line_errors(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     assert_one_line_error(run_cli("info", str(empty)), "no map files")
+
+
+def test_evaluate_a_recording_in_the_second_shard(fr1_map, fr3_shard, fr3_dir, tmp_path):
+    """fr3's held-out frames against the set (fr1, fr3): the queries and the camera of
+    the shard holding fr3, answers as from fr3's map alone."""
+    import reloc
+
+    manifest = write_manifest(tmp_path / "two.mapset.json", [fr1_map, fr3_shard])
+    alone = evaluate(fr3_dir, fr3_shard, every=2).summary
+    both = evaluate(fr3_dir, manifest, every=2).summary
+    assert both["query_camera"] == "fr3" and both["queries"]["source"] == "heldout"
+    for k in ("n_queries", "n_localized", "trans_err_m", "rot_err_deg", "recall_at_1"):
+        assert both[k] == alone[k], k
+    assert alone["n_localized"] >= alone["n_queries"] - 1
+    # the Python entry point takes a set's path too
+    seq = load_sequence(fr3_dir)
+    f = next(f for f in seq.frames if f.index % 5 == 0 and f.t_world_cam is not None)
+    from reloc.camera import PRESETS
+
+    r = reloc.localize_image(fr3_dir / f.rgb, reloc.load_map(manifest, camera=PRESETS["fr3"]))
+    assert r.localized and r.shard == "fr3"
+    te, _ = pose_errors(r.t_world_cam, np.asarray(f.t_world_cam))
+    assert te < 0.05
+
+
+def test_cli_shards_without_a_scheduler(synth_dir, tmp_path):
+    other = tmp_path / "synthetic_two"
+    from reloc.synth import synthesize_sequence
+
+    synthesize_sequence(other, n_frames=12, seed=1)
+    res = run_cli("build-map", str(synth_dir), str(other), "--shards", "-o",
+                  str(tmp_path / "set"), "--holdout-every", "4", "--jobs", "1")
+    assert res.exit_code == 0, res.output
+    assert "map set" in res.stdout and "2 shards" in res.stdout
+    for seq in (synth_dir, other):
+        alone = build_map(seq, tmp_path / f"{seq.name}-alone.h5", holdout_every=4, jobs=1)
+        a, b = read_map(alone.path), read_map(tmp_path / "set" / f"{seq.name}.h5")
+        np.testing.assert_array_equal(a.features.descriptors, b.features.descriptors)
+        np.testing.assert_array_equal(a.features.points_world, b.features.points_world)
+    res = run_cli("build-map", str(synth_dir), "--shards", "-o", str(tmp_path / "set"))
+    assert_one_line_error(res, "set", "exists")
