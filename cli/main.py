@@ -21,7 +21,7 @@ import os
 import signal
 import sys
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import click
 
@@ -201,6 +201,15 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
+def _dask_filter(level: int) -> Callable[[logging.LogRecord], bool]:
+    """Dask sets its own loggers to INFO on import (a local scheduler runs in this
+    process): its records below ``level`` are dropped."""
+    def keep(record: logging.LogRecord) -> bool:
+        return record.levelno >= level or not record.name.startswith(("distributed",
+                                                                         "dask"))
+    return keep
+
+
 def configure_logging(verbose: int, quiet: int) -> None:
     level = max(logging.DEBUG, min(logging.WARNING - 10 * verbose + 10 * quiet,
                                    logging.CRITICAL))
@@ -208,6 +217,7 @@ def configure_logging(verbose: int, quiet: int) -> None:
     for h in [h for h in root.handlers if isinstance(h, _StderrHandler)]:
         root.removeHandler(h)
     handler = _StderrHandler()
+    handler.addFilter(_dask_filter(level if verbose >= 2 else max(level, logging.WARNING)))
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     root.addHandler(handler)
     root.setLevel(level)

@@ -94,6 +94,21 @@ def worker_peak_rss(client: Any) -> dict[str, int]:
     return {str(k): int(v) for k, v in client.run(peak_rss_bytes).items()}
 
 
+def _returning_errors(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` on a worker, a ``RelocError`` returned instead of raised: Dask would
+    retry a raised one (``retries`` is meant for lost workers), and it is the answer."""
+    try:
+        return fn(*args)
+    except RelocError as exc:
+        return exc
+
+
+def _raising_errors(value: Any) -> Any:
+    if isinstance(value, RelocError):
+        raise value
+    return value
+
+
 def _failed(exc: BaseException) -> SchedulerError:
     return SchedulerError(f"a Dask task failed after {TASK_RETRIES} retries: "
                           f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}",
@@ -131,12 +146,13 @@ def extract(groups: list[tuple[Path, Any, list]], orb: Any, client: Any, *,
     for root, cam, specs in groups:
         for a, b in chunks(len(specs), workers):
             blobs = _read_blobs(root, specs[a:b]) if send_images else None
-            futures.append(client.submit(_extract_task, root, cam, orb, specs[a:b], blobs,
-                                         pure=False, retries=TASK_RETRIES))
+            futures.append(client.submit(_returning_errors, _extract_task, root, cam, orb,
+                                         specs[a:b], blobs, pure=False,
+                                         retries=TASK_RETRIES))
 
     def results() -> Iterator:
         for fut in futures:
-            yield from fut.result()
+            yield from _raising_errors(fut.result())
 
     try:
         return list((progress or (lambda it: it))(results()))
@@ -218,8 +234,8 @@ class ShardClient(MapSet):
         self._resolved = [str(Path(p).resolve()) for p in paths]
         workers = sorted(client.scheduler_info()["workers"])
         self._home = [workers[i % len(workers)] for i in range(len(paths))]
-        futures = [client.submit(_shard_catalog, p, shard_name(Path(p)), config, pure=False,
-                                 retries=TASK_RETRIES, workers=[home],
+        futures = [client.submit(_returning_errors, _shard_catalog, p, shard_name(Path(p)),
+                                 config, pure=False, retries=TASK_RETRIES, workers=[home],
                                  allow_other_workers=True)
                    for p, home in zip(self._resolved, self._home, strict=True)]
         catalogs = self._gather(futures)
@@ -228,11 +244,10 @@ class ShardClient(MapSet):
 
     def _gather(self, futures: list) -> list:
         try:
-            return self.client.gather(futures)
-        except RelocError:
-            raise
+            values = self.client.gather(futures)
         except Exception as exc:  # KilledWorker, CommClosedError, ...
             raise _failed(exc) from exc
+        return [_raising_errors(v) for v in values]
 
     def localize(self, query: Any) -> Any:
         import dataclasses
@@ -250,17 +265,13 @@ class ShardClient(MapSet):
             res = first.conclude(query, feats, [], _Stopwatch())
         else:
             light = dataclasses.replace(query, image=np.zeros((0, 0), np.uint8))
-            futures = [self.client.submit(_shard_task, p, name, self.config, self.camera,
-                                          light, feats, pure=False, retries=TASK_RETRIES,
-                                          workers=[home], allow_other_workers=True)
+            futures = [self.client.submit(_returning_errors, _shard_task, p, name,
+                                          self.config, self.camera, light, feats, pure=False,
+                                          retries=TASK_RETRIES, workers=[home],
+                                          allow_other_workers=True)
                        for p, name, home in zip(self._resolved, self.names, self._home,
                                                 strict=True)]
-            try:
-                answers = self.client.gather(futures)
-            except RelocError:
-                raise
-            except Exception as exc:  # KilledWorker, CommClosedError, ...
-                raise _failed(exc) from exc
+            answers = self._gather(futures)
             res = answers[best_answer(answers)]
             shard_ms = {n: a.timings_ms.get("retrieve", 0.0)
                         for n, a in zip(self.names, answers, strict=True)}

@@ -252,3 +252,32 @@ def test_a_bad_local_cluster_size_is_a_one_line_error(synth_dir, tmp_path):
                   "--scheduler", "local:0")
     assert_one_line_error(res, "local:0", "N >= 1")
     assert not (tmp_path / "m.h5").exists()
+
+
+def test_error_on_a_worker_is_the_error_of_the_local_build(client, fr1_dir, tmp_path):
+    import cv2
+
+    from reloc.errors import ImageError
+    from tests.helpers import make_mini_sequence
+
+    s = make_mini_sequence(fr1_dir, tmp_path / "rgbd_dataset_freiburg1_mini", n_frames=6)
+    bad = s.root / s.depth[3]
+    cv2.imwrite(str(bad), np.full((480, 640), 100, np.uint8))  # 8-bit, not a depth PNG
+    errors = []
+    for kw in ({"jobs": 1}, {"scheduler": client}, {"scheduler": client, "send_images": True}):
+        with pytest.raises(ImageError) as exc:
+            build_map(s.root, tmp_path / "m.h5", index="none", **kw)
+        errors.append(str(exc.value))
+        assert not (tmp_path / "m.h5").exists()
+    assert errors[0] == errors[1] == errors[2]
+    assert str(bad) in errors[0] and "expected 16-bit" in errors[0]
+
+
+def test_a_damaged_shard_on_a_worker_is_a_one_line_error(client, fr1_map, fr1_dir, tmp_path):
+    folder = tmp_path / "set"
+    folder.mkdir()
+    (folder / "a.h5").symlink_to(fr1_map)
+    (folder / "b.h5").write_bytes(b"not a map at all" * 64)
+    img = str(fr1_dir / read_map(fr1_map).heldout.rgb[0])
+    res = run_cli("query", img, "--map", str(folder), "--scheduler", client.scheduler.address)
+    assert_one_line_error(res, "b.h5", "not an HDF5 map file")
