@@ -40,7 +40,6 @@ from reloc._buildworker import (
     worker_init,
 )
 from reloc.camera import Camera, resolve_camera
-from reloc.distributed import peak_rss_bytes
 from reloc.errors import MapError, SequenceError
 from reloc.features import OrbConfig
 from reloc.mapdb import (
@@ -534,11 +533,17 @@ def build_map(
                    "index": t_index - t_extract, "write": t_end - t_index},
         recordings=[_recording_report(r) for r in recs],
         n_recordings_kept=0 if old is None else len(old.recordings),
-        peak_rss_bytes={"client": peak_rss_bytes(), "workers": worker_peaks},
+        peak_rss_bytes={"client": _peak_rss_bytes(), "workers": worker_peaks},
     )
     logger.info("built %s: %d frames mapped, %d held out in %.1f s", target, report.n_mapped,
                 report.n_heldout, report.seconds)
     return report
+
+
+def _peak_rss_bytes() -> int:
+    from reloc.distributed import peak_rss_bytes  # its module imports the query side
+
+    return peak_rss_bytes()
 
 
 def _recording_report(r: _Recorded) -> dict:
