@@ -1,20 +1,18 @@
 """Running reloc's work on a Dask cluster (``dask.distributed``; extra ``reloc[distributed]``).
 
 ``connect`` opens a client: an address (``tcp://host:8786``), ``local:N`` for a
-``LocalCluster`` of N single-threaded worker processes on this machine, or an existing
-``Client``. dask is imported on first use only.
+``LocalCluster`` of N single-threaded worker processes, or an existing ``Client``; dask
+is imported on first use. Tasks return a ``RelocError`` rather than raise it, and are
+retried (``TASK_RETRIES``) only when their worker is lost; a task that still fails is a
+``SchedulerError``, never a dropped result.
 
-Build: ``extract`` runs ``_buildworker.run_chunk`` as one task per chunk of frames; the
-workers read the images from shared storage (the paths the client sees) or, with
-``send_images``, get their bytes from the client. The per-frame code is the local
-build's, so the map is the same.
+Build: ``extract`` runs ``_buildworker.run_chunk`` (the local build's per-frame code, so
+the same map) as one task per chunk of frames; the workers read the images at the paths
+the client gives, or get their bytes from the client (``send_images``).
 
-Query: ``ShardClient`` has the workers load the shards (the client never opens them)
-and sends a query's features to every shard; a worker keeps each shard's ``Localizer``
-loaded (memory-mapped) between tasks (``_LOCALIZERS``), runs the shard's stages 2-5 and
-returns its answer; the client keeps the answer with most inliers.
-A task whose worker dies is run again elsewhere (``retries``); one that still fails is
-reported as failed, never dropped.
+Query: ``ShardClient``'s workers load the shards (at the paths given; the client opens
+none) and keep them loaded between tasks (``_LOCALIZERS``); a query's features go to
+every shard, each returns its best answer, the one with most inliers wins.
 """
 
 from __future__ import annotations
@@ -280,7 +278,6 @@ class ShardClient(MapSet):
             res = self.to_set_frames(res, shard_ms)
         res.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
         return res
-
 
 
 def shard_client(path: str | Path, client: Any, config: Any = None, camera: Any = None):
