@@ -164,9 +164,9 @@ def extract(groups: list[tuple[Path, Any, list]], orb: Any, client: Any, *,
 
 # --------------------------------------------------------------------------- query
 
-# On a worker: the Localizers of the shards it was sent, by (path, config), and their
-# copies for other query cameras, by (path, config, camera); kept between tasks (their
-# arrays are memory maps of the shard files)
+# On a worker: the Localizers of the shards it was sent, by (path, retrieval mode), and
+# their copies for other settings or query cameras, by (path, config, camera); kept
+# between tasks (a copy shares the map's memory maps and the retrieval index)
 _LOCALIZERS: dict[tuple, Any] = {}
 
 
@@ -175,16 +175,18 @@ def _shard_localizer(path: str, shard: str, config: Any, camera: Any = None) -> 
 
     from reloc.localize import load_localizer
 
-    loc = _LOCALIZERS.get((path, config))
+    loc = _LOCALIZERS.get((path, config.retrieval))
     if loc is None:
-        loc = _LOCALIZERS[(path, config)] = load_localizer(path, config)
+        loc = _LOCALIZERS[(path, config.retrieval)] = load_localizer(path, config)
         loc.shard = shard
-    if camera is None or camera == loc.camera:
+    camera = camera or loc.data.camera
+    if config == loc.config and camera == loc.camera:
         return loc
     key = (path, config, camera)
-    if key not in _LOCALIZERS:  # the same map and index, another query camera
-        _LOCALIZERS[key] = copy.copy(loc)
-        _LOCALIZERS[key].camera = camera
+    if key not in _LOCALIZERS:
+        variant = copy.copy(loc)
+        variant.config, variant.camera = config, camera
+        _LOCALIZERS[key] = variant
     return _LOCALIZERS[key]
 
 
