@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import logging
 import sys
@@ -138,7 +140,8 @@ def _remote_results(server: str, token_file: Path | None, settings: dict,
 @cli.command("query")
 @click.argument("images", nargs=-1)
 @click.option("--map", "map_path", type=click.Path(path_type=Path), default=None,
-              help="Map file built by reloc build-map (required unless --server).")
+              help="Map file built by reloc build-map, or a map set (a folder of maps or a "
+              "NAME.mapset.json manifest); required unless --server.")
 @click.option("--server", default=None, metavar="URL",
               help="Send the images to a running reloc serve at URL instead of loading a map "
               "(the same answers); settings options given are sent with each image.")
@@ -159,9 +162,13 @@ def _remote_results(server: str, token_file: Path | None, settings: dict,
               help="Write query and best view side by side with the 20 best inlier matches.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Parallel queries (threads; with --server: requests in flight).")
+@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
+              help="Query the map's shards on a Dask cluster (workers keep them loaded): "
+              "a scheduler address or local:N [default: $RELOC_SCHEDULER, else here]. "
+              "Needs reloc[distributed].")
 @verbosity_options
 def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval, depth_path,
-              groundtruth, as_json, draw, jobs, **settings):
+              groundtruth, as_json, draw, jobs, scheduler, **settings):
     """Localize IMAGES (files, folders, or - for paths on stdin) against a map.
 
     Exit code for a single image: 0 localized, 3 no match found; 2 bad input.
@@ -176,6 +183,8 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
         raise click.UsageError("Missing option '--map' (or --server URL).")
     if map_path is not None and server is not None:
         raise click.UsageError("--map and --server exclude each other")
+    if server is not None and scheduler is not None:
+        raise click.UsageError("--scheduler and --server exclude each other")
     single = len(images) == 1 and images[0] != "-" and from_list is None \
         and not Path(images[0]).is_dir()
     if (depth_path or draw) and not single:
@@ -197,12 +206,22 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
         if token_file is not None:
             raise click.UsageError("--token-file goes with --server")
         from reloc.camera import resolve_camera
-        from reloc.localize import load_localizer
+        from reloc.distributed import connect, resolve_scheduler
+        from reloc.mapset import load_map
         from reloc.query import QueryRunner
 
         config = config_from_options(retrieval, **settings)
         cam = resolve_camera(camera) if camera else None
-        localizer = load_localizer(map_path, config, cam)
+        scheduler = resolve_scheduler(scheduler)
+        if draw and scheduler is not None:
+            raise click.UsageError("--draw reads the map here; it cannot be used with "
+                                   "--scheduler")
+        client = None
+        if scheduler is not None:  # open while the results are read; closed with the command
+            stack = contextlib.ExitStack()
+            ctx.call_on_close(stack.close)
+            client = stack.enter_context(connect(scheduler))
+        localizer = load_map(map_path, config, cam, client)
         cameras = {r.camera for r in localizer.data.recordings}
         if cam is None and len(cameras) > 1:
             logging.getLogger("reloc.cli").warning(
@@ -234,8 +253,13 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
         sys.stdout.flush()
     if draw and last is not None and runner is not None:
         from reloc.draw import draw_matches
+        from reloc.mapset import MapSet
 
-        draw_matches(runner.localizer, runner.last_image_path, last, draw)
+        owner = runner.localizer
+        if isinstance(owner, MapSet):  # the best view's shard draws it
+            owner, frame = owner.owner(last)
+            last = dataclasses.replace(last, best_frame=frame)
+        draw_matches(owner, runner.last_image_path, last, draw)
         if not as_json:
             click.echo(f"drawing      {draw}")
     if n_done == 0:

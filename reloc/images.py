@@ -129,14 +129,25 @@ def _decode(buf: np.ndarray, flags: int, path: Path, what: str = "image") -> np.
     return img
 
 
-def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
+def _buffer(path: Path, data: bytes | None) -> np.ndarray:
+    """The bytes of an image file: ``data`` when given (read elsewhere), else the file's."""
+    if data is None:
+        return _read_bytes(path)
+    if not data:
+        raise ImageError("empty file (0 bytes)", where=path)
+    return np.frombuffer(data, dtype=np.uint8)
+
+
+def read_gray(path: str | Path, expected_size: tuple[int, int] | None = None,
+              data: bytes | None = None) -> np.ndarray:
     """Read an image file as uint8 grayscale (H, W).
 
     expected_size: (width, height) the camera model needs; a mismatch is an error
-    (``ImageSizeError``). 16-bit colour images are scaled to 8 bits.
+    (``ImageSizeError``). 16-bit colour images are scaled to 8 bits. data: the file's
+    bytes, read elsewhere (``path`` then only names it in errors).
     """
     path = Path(path)
-    return decode_gray(_read_bytes(path), expected_size, where=path)
+    return decode_gray(_buffer(path, data), expected_size, where=path)
 
 
 def decode_gray(data: bytes | np.ndarray, expected_size: tuple[int, int] | None = None,
@@ -171,10 +182,12 @@ def read_color(path: str | Path) -> np.ndarray:
     return _decode(_read_bytes(path), cv2.IMREAD_COLOR, path)
 
 
-def read_depth(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
-    """Read a 16-bit single-channel depth PNG as uint16 (H, W)."""
+def read_depth(path: str | Path, expected_size: tuple[int, int] | None = None,
+               data: bytes | None = None) -> np.ndarray:
+    """Read a 16-bit single-channel depth PNG as uint16 (H, W) (``data``: as for
+    ``read_gray``)."""
     path = Path(path)
-    img = _decode(_read_bytes(path), cv2.IMREAD_UNCHANGED, path, what="depth image")
+    img = _decode(_buffer(path, data), cv2.IMREAD_UNCHANGED, path, what="depth image")
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
     if img.ndim != 2:
@@ -187,11 +200,12 @@ def read_depth(path: str | Path, expected_size: tuple[int, int] | None = None) -
     return img
 
 
-def read_registered_depth(path: str | Path, camera: Camera) -> np.ndarray:
+def read_registered_depth(path: str | Path, camera: Camera, data: bytes | None = None
+                          ) -> np.ndarray:
     """Read a depth image of ``camera`` (checked against its ``depth_size``) and return it
     registered to the raw colour image: uint16 (height, width), 0 = no reading
-    (``Camera.register_depth``)."""
-    return camera.register_depth(read_depth(path, expected_size=camera.depth_size))
+    (``Camera.register_depth``; ``data``: as for ``read_gray``)."""
+    return camera.register_depth(read_depth(path, expected_size=camera.depth_size, data=data))
 
 
 def depth_to_m(depth_raw: np.ndarray, depth_scale: float) -> np.ndarray:

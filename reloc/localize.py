@@ -160,6 +160,8 @@ class Localization:
     # for drawing: query keypoints (N,2) raw px and inlier (query_idx, map_row) pairs
     query_keypoints_px: np.ndarray | None = None
     inlier_pairs: np.ndarray | None = None
+    inlier_points_world: np.ndarray | None = None  # (P, 3) float32 map points of inlier_pairs
+    shard: str | None = None  # the map set's shard of the best view (None: a single map)
 
     @property
     def localized(self) -> bool:
@@ -256,6 +258,7 @@ class _Verified:
     cand: Candidate  # with all its ratio-tested matches
     hypothesis_inliers: int
     result: LocalMapResult
+    owner: Localizer  # whose map the candidate is a frame of
 
 
 class _Stopwatch:
@@ -278,11 +281,14 @@ class Localizer:
     """Holds a map (and its retrieval index) and localizes query images against it."""
 
     def __init__(self, data: MapData, config: LocalizeConfig | None = None,
-                 camera: Camera | None = None):
+                 camera: Camera | None = None, *, retrieval: bool = True):
+        """retrieval False: no index is loaded (a client that extracts features and
+        leaves retrieval to the Dask workers holding the map, ``reloc.distributed``)."""
         self.data = data
         self.config = config or LocalizeConfig()
         self.camera = camera or data.camera
-        self.retriever = Retriever(data, self.config.retrieval)
+        self.retriever = Retriever(data, self.config.retrieval) if retrieval else None
+        self.shard: str | None = None  # the map's name in a ``reloc.mapset.MapSet``
 
     def with_config(self, config: LocalizeConfig) -> Localizer:
         """A Localizer with other settings sharing this one's map and retrieval index
@@ -303,46 +309,65 @@ class Localizer:
 
     def frame_info(self, f: int) -> dict[str, Any]:
         fr = self.data.frames
-        return {"index": int(fr.index[f]), "timestamp": float(fr.timestamp_s[f]),
+        info = {"index": int(fr.index[f]), "timestamp": float(fr.timestamp_s[f]),
                 "rgb": fr.rgb[f], "map_frame": int(f),
                 "recording": self.data.recordings[int(fr.recording[f])].name}
+        if self.shard is not None:
+            info["shard"] = self.shard
+        return info
 
     # ------------------------------------------------------------------ the pipeline
 
     def localize(self, query: QueryInput) -> Localization:
-        cfg = self.config
         watch = _Stopwatch()
         feats, coarse_knn = self.extract_overlapped(query.image)
         watch.lap("extract")
+        cands = (self.retrieve(feats, coarse_knn) if len(feats) >= self.config.min_keypoints
+                 else [])
+        watch.lap("retrieve")
+        return self.conclude(query, feats, [(self, c) for c in cands], watch)
+
+    def conclude(self, query: QueryInput, feats: QueryFeatures,
+                 owned: list[tuple[Localizer, Candidate]], watch: _Stopwatch) -> Localization:
+        """Stages 3-5 on retrieved candidates, best first, each with the Localizer that
+        owns its map (``self`` for its own; the shards of a ``reloc.mapset.MapSet``, which
+        share ``self``'s config and camera). The best view's owner answers."""
+        cfg = self.config
         n_kp = len(feats)
         if n_kp < cfg.min_keypoints:
             return self._answer(query, watch, STATUS_NO_MATCH,
                                 f"too few features ({n_kp} < {cfg.min_keypoints})",
                                 n_keypoints=n_kp)
-        cands = self.retrieve(feats, coarse_knn)
-        watch.lap("retrieve")
-        base: dict[str, Any] = {"n_keypoints": n_kp, "n_candidates": len(cands),
+        base: dict[str, Any] = {"n_keypoints": n_kp, "n_candidates": len(owned),
                                 "query_keypoints_px": feats.keypoints[:, :2]}
-        if not cands:
+        if not owned:
             return self._answer(query, watch, STATUS_NO_MATCH,
                                 "too few matches (no map frame shares a feature)", **base)
-        two_view: dict[int, Future] = {}
-        verified, reason = self.verify_candidates(feats, cands, watch, two_view)
+        two_view: dict[tuple[int, int], Future] = {}
+        verified, reason = self.verify_candidates(feats, owned, watch, two_view)
         base["n_verified"] = len(verified)
         if not verified or verified[-1].result.n_inliers < cfg.min_inliers:
             if verified:  # the one with most inliers is last
                 best = verified[-1]
-                base.update(self._best_view_fields(best, n_kp),
+                base.update(best.owner._best_view_fields(best, n_kp),
                             n_local_frames=best.result.n_frames,
                             position_std_m=best.result.position_std_m)
                 reason = (f"too few inliers (best view {best.result.n_inliers} < "
                           f"{cfg.min_inliers})")
+                return best.owner._answer(query, watch, STATUS_NO_MATCH, reason, **base)
             return self._answer(query, watch, STATUS_NO_MATCH, reason or "too few matches",
                                 **base)
         best = verified[-1]
+        return best.owner._pose_answer(query, feats, best, base, watch,
+                                       two_view.get((id(best.owner), best.cand.frame)))
+
+    def _pose_answer(self, query: QueryInput, feats: QueryFeatures, best: _Verified,
+                     base: dict[str, Any], watch: _Stopwatch, ahead: Future | None
+                     ) -> Localization:
+        """Stage 5 for the accepted best view (of this Localizer's map)."""
+        n_kp = len(feats)
         t_world_cam = cam_from_world_to_tum(best.result.R_cam_world, best.result.t_cam_world)
         watch.lap("verify")
-        ahead = two_view.get(best.cand.frame)
         hom, ess = ahead.result() if ahead is not None else self.relative_pose(feats, best.cand)
         inlier_pairs = best.result.inlier_pairs
         distance, source, centre = self.distance(query, feats, inlier_pairs, t_world_cam)
@@ -350,7 +375,7 @@ class Localizer:
         return self._answer(
             query, watch, STATUS_LOCALIZED, "", **base, **self._best_view_fields(best, n_kp),
             n_local_frames=best.result.n_frames,
-            accepted_by="local_map" if cfg.local_map else "best_view",
+            accepted_by="local_map" if self.config.local_map else "best_view",
             t_world_cam=t_world_cam,
             reproj_rmse_px=self._rmse(best.result, feats),
             position_std_m=best.result.position_std_m,
@@ -359,6 +384,8 @@ class Localizer:
                                              t_world_cam),
             distance_m=distance, distance_source=source, distance_centre_m=centre,
             inlier_pairs=inlier_pairs,
+            inlier_points_world=np.asarray(
+                self.data.features.points_world[inlier_pairs[:, 1]], np.float32),
         )
 
     # -------------------------------------------------------------------- the stages
@@ -375,7 +402,8 @@ class Localizer:
         thread that extracted them, while the calling thread extracts the fine levels.
         Returns the features and that part of the search (for ``retrieve``), or None."""
         cfg, orb = self.config, self.data.orb_config
-        if (cfg.threads < 2 or self.retriever.mode is not RetrievalMode.INDEX
+        if (cfg.threads < 2 or self.retriever is None
+                or self.retriever.mode is not RetrievalMode.INDEX
                 or orb.detector != "grid" or features.FINE_LEVELS >= orb.n_levels):
             return self.extract(image), None
         keypoints, desc, n_fine, coarse = features.extract_overlapped(
@@ -393,6 +421,7 @@ class Localizer:
         the descriptors from row ``known.start`` on, done already (``extract_overlapped``);
         the rows before it are searched here (the same lists as one search of all)."""
         cfg = self.config
+        assert self.retriever is not None, "a Localizer without retrieval"
         knn_lists = None
         if known is not None:
             dist, rows = self.retriever.search(feats.descriptors[:known.start], cfg.knn)
@@ -404,34 +433,39 @@ class Localizer:
     def match(self, feats: QueryFeatures, cand: Candidate) -> Candidate:
         """A candidate with its full ratio-tested matches (all its descriptors)."""
         cfg = self.config
+        assert self.retriever is not None, "a Localizer without retrieval"
         return self.retriever.match(feats.descriptors, cand, ratio=cfg.ratio,
                                     max_distance=cfg.max_distance, mutual=cfg.mutual)
 
-    def verify_candidates(self, feats: QueryFeatures, cands: list[Candidate],
-                          watch: _Stopwatch, two_view: dict[int, Future] | None = None
+    def verify_candidates(self, feats: QueryFeatures,
+                          owned: list[tuple[Localizer, Candidate]], watch: _Stopwatch,
+                          two_view: dict[tuple[int, int], Future] | None = None
                           ) -> tuple[list[_Verified], str | None]:
-        """Match and verify the candidates in vote order (see the module docstring).
-        Returns the verified ones, the one with most inliers last, and, when none could
-        be verified, why. With ``threads >= 2``, the first candidate's ``relative_pose``
-        starts in a worker thread; its future is put into ``two_view`` by frame."""
+        """Match and verify the candidates in vote order, each by its owner (see the module
+        docstring). Returns the verified ones, the one with most inliers last, and, when
+        none could be verified, why. With ``threads >= 2``, the first candidate's
+        ``relative_pose`` starts in a worker thread; its future is put into ``two_view``
+        by (id of the owner, frame)."""
         cfg = self.config
         out: list[_Verified] = []
         most_matches = 0
         reason = None
-        for i, cand in enumerate(cands):
-            m = self.match(feats, cand)
+        for i, (owner, cand) in enumerate(owned):
+            m = owner.match(feats, cand)
             watch.lap("match")
             if i == 0 and two_view is not None and cfg.threads >= 2 and m.n_matches:
-                two_view[m.frame] = background(self.relative_pose, feats, m)
+                two_view[(id(owner), m.frame)] = background(owner.relative_pose, feats, m)
             if cfg.min_match_ratio > 0 and m.n_matches / len(feats) < cfg.min_match_ratio:
                 reason = (f"match ratio {m.n_matches / len(feats):.2f} below "
                           f"{cfg.min_match_ratio:.2f}")
                 continue
-            near = self.hypothesis_matches(m)
+            near = owner.hypothesis_matches(m)
             most_matches = max(most_matches, near.n_matches)
             if near.n_matches < cfg.min_matches:
                 continue
-            v = self.verify(feats, m, near, known=[o.result for o in out])
+            # poses of other shards are not compared: their world frames may differ
+            v = owner.verify(feats, m, near,
+                             known=[o.result for o in out if o.owner is owner])
             watch.lap("verify")
             if v is None:
                 reason = reason or "too few inliers (no candidate gave a PnP pose)"
@@ -475,14 +509,14 @@ class Localizer:
         if not cfg.local_map:
             inl = np.ones(len(seed), bool)
             res = LocalMapResult(hyp.R_cam_world, hyp.t_cam_world, seed[:, :2], inl, 1)
-            return _Verified(cand, hyp.n_inliers, res)
+            return _Verified(cand, hyp.n_inliers, res, self)
         frames = localmap.local_frames(self.data, hyp.t_world_cam, cand.frame,
                                        max_frames=cfg.local_map_frames)
         res = localmap.verify(feats, self.data, frames, seed, hyp.R_cam_world, hyp.t_cam_world,
                               K, (self.camera.width, self.camera.height),
                               radii_px=cfg.search_radii_px, max_distance=cfg.max_distance,
                               inlier_px=cfg.pnp_ransac_px)
-        return _Verified(cand, hyp.n_inliers, res)
+        return _Verified(cand, hyp.n_inliers, res, self)
 
     def relative_pose(self, feats: QueryFeatures, cand: Candidate
                       ) -> tuple[RelativePose | None, RelativePose | None]:
@@ -541,7 +575,8 @@ class Localizer:
     def _answer(self, query: QueryInput, watch: _Stopwatch, status: str, reason: str,
                 **kw: Any) -> Localization:
         res = Localization(status=status, reason=reason, image=query.name,
-                           timestamp_s=query.timestamp_s, timings_ms=watch.timings(), **kw)
+                           timestamp_s=query.timestamp_s, timings_ms=watch.timings(),
+                           shard=self.shard if "best_frame" in kw else None, **kw)
         if query.gt_t_world_cam is not None and res.best_frame is not None:
             res.gt = self._gt_block(res, query.gt_t_world_cam)
         return res
@@ -595,14 +630,15 @@ def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,
     return Localizer(data, config, camera)
 
 
-def localize_image(image: str | Path | np.ndarray, localizer: Localizer | str | Path, *,
+def localize_image(image: str | Path | np.ndarray, localizer: Any, *,
                    config: LocalizeConfig | None = None, depth: str | Path | None = None,
                    gt_t_world_cam: np.ndarray | None = None) -> Localization:
     """Localize one image against a map: the whole ``reloc query`` pipeline.
 
     image: a file path (read as gray, checked against the camera's size) or a uint8
-    array (gray or BGR); localizer: a ``Localizer`` or a map path (loaded with
-    ``config``; load it once with ``load_localizer`` for many images); depth: the
+    array (gray or BGR); localizer: a ``Localizer`` or ``reloc.mapset.MapSet``, or the
+    path of a map or map set (loaded with ``config``; load it once with
+    ``load_localizer`` or ``reloc.load_map`` for many images); depth: the
     query's depth PNG, for the distance to the scene; gt_t_world_cam: the true pose
     (7,), for the errors in ``Localization.gt``. Returns the ``Localization``
     (``status`` "localized" or "no_match", ``t_world_cam`` tx ty tz qx qy qz qw).
@@ -611,8 +647,10 @@ def localize_image(image: str | Path | np.ndarray, localizer: Localizer | str | 
     from reloc.images import read_gray, read_registered_depth
     from reloc.query import timestamp_from_name
 
-    if not isinstance(localizer, Localizer):
-        localizer = load_localizer(localizer, config)
+    if isinstance(localizer, (str, Path)):
+        from reloc.mapset import load_map
+
+        localizer = load_map(localizer, config)
     elif config is not None and config != localizer.config:
         raise ValueError("config differs from the given Localizer's config")
     size = (localizer.camera.width, localizer.camera.height)
