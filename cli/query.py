@@ -72,8 +72,9 @@ def format_human(d: dict) -> str:
     lines.append(f"status       {status}" + (f": {d['reason']}" if d["reason"] else ""))
     bf = d.get("best_frame")
     if bf:
-        lines.append(f"best view    map frame {bf['map_frame']} (sequence index {bf['index']}, "
-                     f"t={bf['timestamp']:.6f}, {bf['rgb']})")
+        shard = f"shard {bf['shard']}, " if bf.get("shard") else ""
+        lines.append(f"best view    {shard}map frame {bf['map_frame']} (sequence index "
+                     f"{bf['index']}, t={bf['timestamp']:.6f}, {bf['rgb']})")
     lines.append(f"features     {d['n_keypoints']} keypoints, {d['n_matches']} matches to the "
                  f"best view (ratio {d['match_ratio']:.2f}), {d['n_inliers']} inlier keypoints "
                  f"over {d['n_local_frames']} mapped views")
