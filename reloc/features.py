@@ -158,26 +158,27 @@ def extract(image: np.ndarray, config: OrbConfig | None = None, *,
 
 def extract_overlapped(image: np.ndarray, config: OrbConfig,
                        then: Callable[[np.ndarray], T] | None
-                       ) -> tuple[np.ndarray, np.ndarray, int, T | None]:
-    """``extract(threads=2)`` of a ``grid`` config that also runs ``then(descriptors)`` on
-    the coarse levels' descriptors in the worker thread as soon as they are computed
-    (e.g. their index search, which then overlaps the fine levels' extraction).
+                       ) -> tuple[np.ndarray, np.ndarray, int, list[T]]:
+    """``extract(threads=2)`` of a ``grid`` config that also runs ``then(descriptors)``
+    on each half as soon as it is computed, in the thread that computed it: the coarse
+    levels' in the worker thread, the fine levels' in the calling thread (e.g. their
+    index search, so that each half's search overlaps the other half's extraction).
 
     Returns keypoints, descriptors (as ``extract``: fine levels first), the number of
-    fine-level rows (the coarse ones follow) and ``then``'s result (None without
-    ``then`` or coarse features)."""
+    fine-level rows (the coarse ones follow) and ``then``'s results, fine half first
+    (for the halves that have features; [] without ``then``)."""
     gray = to_gray(image)
     coarse_levels = range(min(FINE_LEVELS, config.n_levels), config.n_levels)
 
-    def coarse() -> tuple[np.ndarray, np.ndarray, T | None]:
-        arr, desc = _grid_features(gray, config, coarse_levels)
-        return arr, desc, (then(desc) if then is not None and len(desc) else None)
+    def half(levels: range) -> tuple[np.ndarray, np.ndarray, list[T]]:
+        arr, desc = _grid_features(gray, config, levels)
+        return arr, desc, ([then(desc)] if then is not None and len(desc) else [])
 
-    job = background(coarse)
-    fine_arr, fine_desc = _grid_features(gray, config, range(coarse_levels.start))
+    job = background(half, coarse_levels)
+    fine_arr, fine_desc, fine_after = half(range(coarse_levels.start))
     arr, desc, after = job.result()
     return (np.concatenate([fine_arr, arr]), np.concatenate([fine_desc, desc]),
-            len(fine_arr), after)
+            len(fine_arr), fine_after + after)
 
 
 def _keypoint_array(kps: Any) -> np.ndarray:

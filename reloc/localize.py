@@ -242,15 +242,6 @@ def dumps_localization(d: dict[str, Any]) -> str:
     return json.dumps(d, default=_json_value)
 
 
-@dataclass(frozen=True)
-class _KnnPart:
-    """The index search of a query's descriptors from row ``start`` on."""
-
-    start: int
-    dist: np.ndarray
-    rows: np.ndarray
-
-
 @dataclass
 class _Verified:
     """One candidate view after geometric verification."""
@@ -320,9 +311,9 @@ class Localizer:
 
     def localize(self, query: QueryInput) -> Localization:
         watch = _Stopwatch()
-        feats, coarse_knn = self.extract_overlapped(query.image)
+        feats, knn_lists = self.extract_overlapped(query.image)
         watch.lap("extract")
-        cands = (self.retrieve(feats, coarse_knn) if len(feats) >= self.config.min_keypoints
+        cands = (self.retrieve(feats, knn_lists) if len(feats) >= self.config.min_keypoints
                  else [])
         watch.lap("retrieve")
         return self.conclude(query, feats, [(self, c) for c in cands], watch)
@@ -396,36 +387,36 @@ class Localizer:
                                   threads=self.config.threads)
         return self._features(keypoints, desc)
 
-    def extract_overlapped(self, image: np.ndarray) -> tuple[QueryFeatures, _KnnPart | None]:
+    def extract_overlapped(self, image: np.ndarray
+                           ) -> tuple[QueryFeatures, tuple[np.ndarray, np.ndarray] | None]:
         """``extract``; with ``threads >= 2``, index retrieval and the ``grid`` detector,
-        the coarse pyramid levels' descriptors are searched in the index by the worker
-        thread that extracted them, while the calling thread extracts the fine levels.
-        Returns the features and that part of the search (for ``retrieve``), or None."""
+        each half of the pyramid (fine levels in this thread, coarse ones in a worker) is
+        searched in the index (one faiss thread each) by the thread that extracted it, as
+        soon as it is extracted. Returns the features and their k-NN lists (for
+        ``retrieve``), or None when they are not searched yet."""
         cfg, orb = self.config, self.data.orb_config
         if (cfg.threads < 2 or self.retriever is None
                 or self.retriever.mode is not RetrievalMode.INDEX
                 or orb.detector != "grid" or features.FINE_LEVELS >= orb.n_levels):
             return self.extract(image), None
-        keypoints, desc, n_fine, coarse = features.extract_overlapped(
+        keypoints, desc, _, lists = features.extract_overlapped(
             image, orb, lambda d: self.retriever.search(d, cfg.knn, threads=1))
-        part = None if coarse is None else _KnnPart(n_fine, *coarse)
-        return self._features(keypoints, desc), part
+        knn = None
+        if lists:  # the halves' lists in row order: the same as one search of all rows
+            knn = (np.concatenate([d for d, _ in lists]), np.concatenate([r for _, r in lists]))
+        return self._features(keypoints, desc), knn
 
     def _features(self, keypoints: np.ndarray, desc: np.ndarray) -> QueryFeatures:
         undist = (self.camera.undistort_points(keypoints[:, :2]) if len(keypoints)
                   else np.zeros((0, 2)))
         return QueryFeatures(keypoints, undist, desc)
 
-    def retrieve(self, feats: QueryFeatures, known: _KnnPart | None = None) -> list[Candidate]:
-        """The top-K candidate views, most votes first. ``known``: the index search of
-        the descriptors from row ``known.start`` on, done already (``extract_overlapped``);
-        the rows before it are searched here (the same lists as one search of all)."""
+    def retrieve(self, feats: QueryFeatures,
+                 knn_lists: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
+        """The top-K candidate views, most votes first. ``knn_lists``: the index search of
+        the descriptors, when done already (``extract_overlapped``)."""
         cfg = self.config
         assert self.retriever is not None, "a Localizer without retrieval"
-        knn_lists = None
-        if known is not None:
-            dist, rows = self.retriever.search(feats.descriptors[:known.start], cfg.knn)
-            knn_lists = (np.concatenate([dist, known.dist]), np.concatenate([rows, known.rows]))
         return self.retriever.rank(feats.descriptors, top_k=cfg.top_k, ratio=cfg.ratio,
                                    max_distance=cfg.max_distance, knn=cfg.knn,
                                    mutual=cfg.mutual, knn_lists=knn_lists)
