@@ -200,12 +200,17 @@ class Service:
 
 def _worker_init(workers: int) -> None:
     """faiss threads of a worker thread: the cores shared among the workers (OpenMP keeps
-    the count per thread, and a thread started outside OpenMP gets all cores)."""
+    the count per thread, and a thread started outside OpenMP gets all cores). With
+    several workers OpenCV runs single-threaded too (its thread pool is per process):
+    the requests, not one request's pixels, are what runs side by side."""
+    import cv2
+
     from reloc.index import set_num_threads, use_default_threads
 
     n = use_default_threads()
     if workers > 1:
         set_num_threads(max(1, n // workers))
+        cv2.setNumThreads(1)
 
 
 def _bearer_ok(header: str | None, token: str) -> bool:
