@@ -152,13 +152,18 @@ class Retriever:
                ) -> tuple[np.ndarray, np.ndarray]:
         """``index`` mode: the ``knn`` nearest map descriptors of each query descriptor,
         (distances (M, knn), map rows (M, knn)). ``threads``: faiss threads for this call
-        in the calling thread (None: as set)."""
+        (the calling thread's setting is restored after it; None: as set)."""
         assert self._index is not None, "search needs index retrieval"
-        if threads is not None:
-            from reloc.index import set_num_threads
+        if threads is None:
+            return self._index.search(query_desc, knn)
+        import faiss
 
-            set_num_threads(threads)
-        return self._index.search(query_desc, knn)
+        before = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(max(1, int(threads)))
+        try:
+            return self._index.search(query_desc, knn)
+        finally:
+            faiss.omp_set_num_threads(before)
 
     def rank(self, query_desc: np.ndarray, *, top_k: int = 5, ratio: float = 0.8,
              max_distance: int = 64, knn: int = 8, mutual: bool = False,

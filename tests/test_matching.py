@@ -98,3 +98,20 @@ def test_hamming_distances_against_bit_count():
            for x, y in zip(a, b, strict=True)]
     assert hamming_distances(a, b).tolist() == ref
     assert ratio_matches(a, b[:1], 0.8, 64)[0].size == 0  # one train row: no ratio test
+
+
+def test_search_with_its_own_thread_count_restores_the_callers(fr1_map):
+    """A query's half-pyramid searches use one faiss thread; the calling thread's own
+    setting (what later searches and matches use) is left as it was."""
+    import faiss
+
+    from reloc.localize import load_localizer
+
+    loc = load_localizer(fr1_map)
+    desc = loc.data.features.descriptors[:300]
+    faiss.omp_set_num_threads(2)
+    d1, r1 = loc.retriever.search(desc, 4, threads=1)
+    assert faiss.omp_get_max_threads() == 2
+    d2, r2 = loc.retriever.search(desc, 4)
+    assert np.array_equal(d1, d2) and np.array_equal(r1, r2)
+    assert (r1[:, 0] == np.arange(300)).mean() > 0.95  # each map descriptor finds itself
