@@ -4,6 +4,8 @@
 inputs and outputs (timings in ``Localization.timings_ms``):
 
 1. extract   ORB with the map's settings; keypoints undistorted with the query camera.
+             With ``threads >= 2`` the fine and coarse pyramid halves are extracted side
+             by side, each then searched in the index by its own thread.
 2. retrieve  top-K candidate map frames by ratio-tested votes (``reloc.matching``).
 3. match     per candidate, in vote order: its full ratio-tested matches with a 3D point.
 4. verify    PnP + RANSAC on the candidate's matches gives a pose hypothesis; with at
