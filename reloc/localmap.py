@@ -348,7 +348,10 @@ def best_reprojecting(matches: np.ndarray, query: QueryFeatures, data: MapData, 
         return matches.reshape(0, 3)
     err = reprojection_errors_px(data.features.points_world[matches[:, 1]],
                                  query.undist[matches[:, 0]], K, R_cam_world, t_cam_world)
-    order = np.lexsort((matches[:, 1], err, matches[:, 0]))
+    # one int64 key: query_idx, then the error's float32 bits (ordered as the non-negative
+    # errors are; +inf too); equal errors keep the order of ``matches``
+    err_bits = np.ascontiguousarray(err, np.float32).view(np.int32).astype(np.int64)
+    order = np.argsort((matches[:, 0] << 32) | err_bits, kind="stable")
     m = matches[order]
     first = np.concatenate([[True], m[1:, 0] != m[:-1, 0]])
     return m[first]

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import assert_one_line_error, run_cli
 
 from reloc.build import build_map, build_shards
 from reloc.evaluation import evaluate
@@ -20,7 +21,6 @@ from reloc.localize import LocalizeConfig, QueryInput, load_localizer
 from reloc.mapdb import read_map
 from reloc.mapset import load_map_set, write_manifest
 from reloc.tum import load_sequence
-from tests.helpers import assert_one_line_error, run_cli
 
 distributed = pytest.importorskip("distributed") if not os.environ.get("CI") else \
     __import__("distributed")  # the test extra installs it: never skipped in CI
@@ -99,7 +99,7 @@ def test_cli_build_on_a_slice_of_real_data(client, fr1_dir, tmp_path):
 
 
 def test_shards_one_per_recording(client, synth_dir, fr3_dir, tmp_path):
-    from tests.helpers import make_mini_sequence
+    from helpers import make_mini_sequence
 
     mini = make_mini_sequence(fr3_dir, tmp_path / "freiburg3_mini", n_frames=12, start=30).root
     reports = build_shards([synth_dir, mini], tmp_path / "set", holdout_every=4,
@@ -256,9 +256,9 @@ def test_a_bad_local_cluster_size_is_a_one_line_error(synth_dir, tmp_path):
 
 def test_error_on_a_worker_is_the_error_of_the_local_build(client, fr1_dir, tmp_path):
     import cv2
+    from helpers import make_mini_sequence
 
     from reloc.errors import ImageError
-    from tests.helpers import make_mini_sequence
 
     s = make_mini_sequence(fr1_dir, tmp_path / "rgbd_dataset_freiburg1_mini", n_frames=6)
     bad = s.root / s.depth[3]

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_one_line_error, run_cli
 
 from reloc.camera import PRESETS, Camera, DepthCamera, parse_camera_yaml
 from reloc.errors import FormatError, SequenceError
@@ -27,7 +28,6 @@ from reloc.layouts import (
 )
 from reloc.synth import make_scene
 from reloc.synth.layouts import SCANNET_COLOR, SCANNET_DEPTH, synthesize_layout
-from tests.helpers import assert_one_line_error, run_cli
 
 N_7SCENES = 48  # 36 train (seq-01, seq-02), 12 test (seq-03)
 N_SCANNET = 30

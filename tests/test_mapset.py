@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers import assert_one_line_error, run_cli
 
 from reloc.build import build_map
 from reloc.evaluation import evaluate
@@ -18,7 +19,6 @@ from reloc.localize import LocalizeConfig, QueryInput, load_localizer
 from reloc.mapdb import read_map
 from reloc.mapset import MapSet, load_map_set, write_manifest
 from reloc.tum import load_sequence
-from tests.helpers import assert_one_line_error, run_cli
 
 
 def _without_set_fields(d: dict) -> dict:

@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers import assert_one_line_error, gt_pose_at, make_mini_sequence, run_cli, tum_rows
 
 from reloc.errors import FormatError
 from reloc.mapdb import read_map
@@ -19,7 +20,6 @@ from reloc.tum import (
     pose_coverage,
     read_trajectory,
 )
-from tests.helpers import assert_one_line_error, gt_pose_at, make_mini_sequence, run_cli, tum_rows
 
 SHIFT_M = np.array([0.05, 0.0, 0.0])  # a trajectory that is the ground truth moved by 5 cm
 

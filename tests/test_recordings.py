@@ -10,12 +10,12 @@ import json
 import h5py
 import numpy as np
 import pytest
+from helpers import assert_one_line_error, make_mini_sequence, run_cli
 
 from reloc.build import build_map
 from reloc.camera import PRESETS
 from reloc.evaluation import evaluate
 from reloc.mapdb import read_map
-from tests.helpers import assert_one_line_error, make_mini_sequence, run_cli
 
 FR1_NAME = "rgbd_dataset_freiburg1_xyz"
 FR3_NAME = "rgbd_dataset_freiburg3_teddy"
