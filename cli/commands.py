@@ -61,6 +61,13 @@ def setting_options():
     return out
 
 
+# query and evaluate: the map's shards queried on a Dask cluster
+query_scheduler_option = click.option(
+    "--scheduler", default=None, metavar="ADDRESS|local:N",
+    help="Query the map's shards on a Dask cluster (workers keep them loaded): a scheduler "
+    "address or local:N [default: $RELOC_SCHEDULER, else here]. Needs reloc[distributed].")
+
+
 def matching_options(func):
     """The localization pipeline options shared by ``reloc query`` and ``reloc evaluate``:
     ``--retrieval`` and one option per ``reloc.settings.QUERY_SETTINGS``."""

@@ -7,7 +7,13 @@ from pathlib import Path
 
 import click
 
-from reloc.cli.commands import _quiet, config_from_options, matching_options, verbosity_options
+from reloc.cli.commands import (
+    _quiet,
+    config_from_options,
+    matching_options,
+    query_scheduler_option,
+    verbosity_options,
+)
 from reloc.cli.main import FiniteFloatRange, cli, progress_bar
 from reloc.settings import QUERY_SETTINGS
 
@@ -82,10 +88,7 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @click.option("--overwrite", is_flag=True, help="Replace an existing report folder.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Parallel queries (threads); the results are the same.")
-@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
-              help="Query the map's shards on a Dask cluster (workers keep them loaded): "
-              "a scheduler address or local:N [default: $RELOC_SCHEDULER, else here]. "
-              "Needs reloc[distributed].")
+@query_scheduler_option
 @verbosity_options
 def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, camera, max_dt,
                  as_json, no_plots, overwrite, jobs, scheduler, **kwargs):

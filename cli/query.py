@@ -12,7 +12,13 @@ from pathlib import Path
 
 import click
 
-from reloc.cli.commands import _quiet, config_from_options, matching_options, verbosity_options
+from reloc.cli.commands import (
+    _quiet,
+    config_from_options,
+    matching_options,
+    query_scheduler_option,
+    verbosity_options,
+)
 from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
 from reloc.errors import FormatError, ImageError, RelocError
 from reloc.images import IMAGE_SUFFIXES
@@ -163,10 +169,7 @@ def _remote_results(server: str, token_file: Path | None, settings: dict,
               help="Write query and best view side by side with the 20 best inlier matches.")
 @click.option("--jobs", type=click.IntRange(min=1, max=64), default=1, show_default=True,
               help="Parallel queries (threads; with --server: requests in flight).")
-@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
-              help="Query the map's shards on a Dask cluster (workers keep them loaded): "
-              "a scheduler address or local:N [default: $RELOC_SCHEDULER, else here]. "
-              "Needs reloc[distributed].")
+@query_scheduler_option
 @verbosity_options
 def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval, depth_path,
               groundtruth, as_json, draw, jobs, scheduler, **settings):
