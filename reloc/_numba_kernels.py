@@ -23,37 +23,62 @@ def popcount64(x):  # pragma: no cover - compiled
 
 
 @_jit
-def best_two(px, py, r, pred, m_desc, order, left, x0, y0, band_px, tx, ty, t_oct,
-             t_desc):  # pragma: no cover - compiled
-    n = px.shape[0]
+def _best_two_at(px, py, r, pred, m_desc, p, order, left, x0, y0, band_px, tx, ty, t_oct,
+                 t_desc):  # pragma: no cover - compiled
     n_bands, width = left.shape
+    rr = r * r
+    b0 = max(int(np.floor((py - r) / band_px)) - y0, 0)
+    b1 = min(int(np.floor((py + r) / band_px)) - y0, n_bands - 1)
+    c_lo = min(max(int(np.floor(px - r)) - x0, 0), width - 1)
+    c_hi = min(max(int(np.floor(px + r)) - x0 + 1, 0), width - 1)
+    bj, bd, sj, sd = -1, 1 << 30, -1, 1 << 30
+    for b in range(b0, b1 + 1):
+        for s in range(left[b, c_lo], left[b, c_hi]):
+            j = order[s]
+            dx = px - tx[j]
+            dy = py - ty[j]
+            if dx * dx + dy * dy > rr or abs(t_oct[j] - pred) > 1:
+                continue
+            d = 0
+            for w in range(t_desc.shape[1]):
+                d += int(popcount64(m_desc[p, w] ^ t_desc[j, w]))
+            if d < bd:
+                sj, sd = bj, bd
+                bj, bd = j, d
+            elif d < sd:
+                sj, sd = j, d
+    return bj, bd, sj, sd
+
+
+@_jit
+def best_two_projected(X, dir_m, level_m, log_depth_m, m_desc, R, t, centre, fx, fy, cx, cy,
+                       w_px, h_px, min_cos, n_levels, log_scale, radii, order, left, x0, y0,
+                       band_px, tx, ty, t_oct, t_desc):  # pragma: no cover - compiled
+    n = X.shape[0]
     best_j = np.full(n, -1, np.int64)
     best_d = np.zeros(n, np.int64)
     second_j = np.full(n, -1, np.int64)
     second_d = np.zeros(n, np.int64)
     for p in range(n):
-        rr = r[p] * r[p]
-        b0 = max(int(np.floor((py[p] - r[p]) / band_px)) - y0, 0)
-        b1 = min(int(np.floor((py[p] + r[p]) / band_px)) - y0, n_bands - 1)
-        c_lo = min(max(int(np.floor(px[p] - r[p])) - x0, 0), width - 1)
-        c_hi = min(max(int(np.floor(px[p] + r[p])) - x0 + 1, 0), width - 1)
-        bj, bd, sj, sd = -1, 1 << 30, -1, 1 << 30
-        for b in range(b0, b1 + 1):
-            for s in range(left[b, c_lo], left[b, c_hi]):
-                j = order[s]
-                dx = px[p] - tx[j]
-                dy = py[p] - ty[j]
-                if dx * dx + dy * dy > rr or abs(t_oct[j] - pred[p]) > 1:
-                    continue
-                d = 0
-                for w in range(t_desc.shape[1]):
-                    d += int(popcount64(m_desc[p, w] ^ t_desc[j, w]))
-                if d < bd:
-                    sj, sd = bj, bd
-                    bj, bd = j, d
-                elif d < sd:
-                    sj, sd = j, d
-        best_j[p], best_d[p], second_j[p], second_d[p] = bj, bd, sj, sd
+        x = X[p, 0] * R[0, 0] + X[p, 1] * R[0, 1] + X[p, 2] * R[0, 2] + t[0]
+        y = X[p, 0] * R[1, 0] + X[p, 1] * R[1, 1] + X[p, 2] * R[1, 2] + t[1]
+        z = X[p, 0] * R[2, 0] + X[p, 1] * R[2, 1] + X[p, 2] * R[2, 2] + t[2]
+        if not z > 0.05:
+            continue
+        u = fx * x / z + cx
+        v = fy * y / z + cy
+        if not (u >= 0 and u < w_px and v >= 0 and v < h_px):
+            continue
+        dx, dy, dz = X[p, 0] - centre[0], X[p, 1] - centre[1], X[p, 2] - centre[2]
+        cos = (dx * dir_m[p, 0] + dy * dir_m[p, 1] + dz * dir_m[p, 2]) \
+            / np.sqrt(dx * dx + dy * dy + dz * dz)
+        level_f = level_m[p] + (log_depth_m[p] - np.log(z)) / log_scale
+        if not (cos >= min_cos and level_f > -1.0 and level_f < n_levels):
+            continue
+        pred = min(max(int(np.rint(level_f)), 0), n_levels - 1)
+        best_j[p], best_d[p], second_j[p], second_d[p] = _best_two_at(
+            u, v, radii[pred], pred, m_desc, p, order, left, x0, y0, band_px, tx, ty, t_oct,
+            t_desc)
     return best_j, best_d, second_j, second_d
 
 
@@ -99,3 +124,35 @@ def normal_equations(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta):  # pra
         for b in range(a):
             H[a, b] = H[b, a]
     return H, g, n_used
+
+
+@_jit
+def best_reprojecting(q_idx, X, uv, R, t, fx, fy, cx, cy, n_query):  # pragma: no cover
+    n = q_idx.shape[0]
+    err = np.empty(n, np.float32)
+    for i in range(n):
+        x = X[i, 0] * R[0, 0] + X[i, 1] * R[0, 1] + X[i, 2] * R[0, 2] + t[0]
+        y = X[i, 0] * R[1, 0] + X[i, 1] * R[1, 1] + X[i, 2] * R[1, 2] + t[1]
+        z = X[i, 0] * R[2, 0] + X[i, 1] * R[2, 1] + X[i, 2] * R[2, 2] + t[2]
+        if z > 1e-6:
+            k = q_idx[i]
+            err[i] = np.float32(np.hypot(fx * x / z + cx - uv[k, 0], fy * y / z + cy - uv[k, 1]))
+        else:
+            err[i] = np.inf
+    key = err.view(np.int32)  # ordered as the errors (all >= 0, NaN last)
+    best = np.full(n_query, -1, np.int64)
+    for i in range(n):
+        k = q_idx[i]
+        if best[k] < 0 or key[i] < key[best[k]]:
+            best[k] = i
+    count = 0
+    for k in range(n_query):
+        if best[k] >= 0:
+            count += 1
+    out = np.empty(count, np.int64)
+    count = 0
+    for k in range(n_query):
+        if best[k] >= 0:
+            out[count] = best[k]
+            count += 1
+    return out

@@ -22,6 +22,7 @@ Two detectors (``OrbConfig.detector``), both with OpenCV's rBRIEF descriptors:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from typing import Any, TypeVar
 import cv2
 import numpy as np
 
-from reloc.workers import background
+from reloc.workers import background, in_worker_thread
 
 T = TypeVar("T")
 
@@ -160,25 +161,72 @@ def extract_overlapped(image: np.ndarray, config: OrbConfig,
                        then: Callable[[np.ndarray], T] | None
                        ) -> tuple[np.ndarray, np.ndarray, int, list[T]]:
     """``extract(threads=2)`` of a ``grid`` config that also runs ``then(descriptors)``
-    on each half as soon as it is computed, in the thread that computed it: the coarse
-    levels' in the worker thread, the fine levels' in the calling thread (e.g. their
-    index search, so that each half's search overlaps the other half's extraction).
+    on the features as soon as they are computed (e.g. their index search, so that it
+    overlaps the rest of the extraction): the coarse levels' in the worker thread that
+    extracts them, the fine levels' in chunks of ``THEN_CHUNK`` rows, taken by the
+    calling thread and, once it is done with the coarse half, by the worker too (the
+    fine half is the larger one; ``then`` must treat rows independently).
 
     Returns keypoints, descriptors (as ``extract``: fine levels first), the number of
-    fine-level rows (the coarse ones follow) and ``then``'s results, fine half first
-    (for the halves that have features; [] without ``then``)."""
+    fine-level rows (the coarse ones follow) and ``then``'s results in row order (fine
+    chunks, then the coarse half; [] without ``then`` or without features)."""
     gray = to_gray(image)
     coarse_levels = range(min(FINE_LEVELS, config.n_levels), config.n_levels)
+    fine = _SharedChunks(then)
+    # called from a pool thread, ``background`` runs the job at once in this thread:
+    # it must not wait for the fine half, which this thread computes afterwards
+    help_after = not in_worker_thread()
 
-    def half(levels: range) -> tuple[np.ndarray, np.ndarray, list[T]]:
-        arr, desc = _grid_features(gray, config, levels)
-        return arr, desc, ([then(desc)] if then is not None and len(desc) else [])
+    def coarse() -> tuple[np.ndarray, np.ndarray, list[T]]:
+        arr, desc = _grid_features(gray, config, coarse_levels)
+        after = [then(desc)] if then is not None and len(desc) else []
+        if help_after:
+            fine.ready.wait()
+            fine.work()
+        return arr, desc, after
 
-    job = background(half, coarse_levels)
-    fine_arr, fine_desc, fine_after = half(range(coarse_levels.start))
+    job = background(coarse)
+    try:
+        fine_arr, fine_desc = _grid_features(gray, config, range(coarse_levels.start))
+    except BaseException:
+        fine.publish(None)
+        raise
+    fine.publish(fine_desc)
+    fine.work()
     arr, desc, after = job.result()
     return (np.concatenate([fine_arr, arr]), np.concatenate([fine_desc, desc]),
-            len(fine_arr), fine_after + after)
+            len(fine_arr), fine.results() + after)
+
+
+THEN_CHUNK = 96  # extract_overlapped: rows of the fine half per ``then`` call
+
+
+class _SharedChunks:
+    """``then`` over chunks of rows published once, by whichever threads call ``work``."""
+
+    def __init__(self, then: Callable[[np.ndarray], Any] | None):
+        self.then, self.ready = then, threading.Event()
+        self._rows: np.ndarray | None = None
+        self._bounds: list[tuple[int, int]] = []
+        self._out: dict[int, Any] = {}
+        self._next = itertools.count()  # next(): atomic under the GIL
+
+    def publish(self, rows: np.ndarray | None) -> None:
+        if rows is not None and self.then is not None and len(rows):
+            self._rows = rows
+            self._bounds = [(lo, min(lo + THEN_CHUNK, len(rows)))
+                            for lo in range(0, len(rows), THEN_CHUNK)]
+        self.ready.set()
+
+    def work(self) -> None:
+        assert self.then is not None or not self._bounds
+        while (i := next(self._next)) < len(self._bounds):
+            lo, hi = self._bounds[i]
+            self._out[i] = self.then(self._rows[lo:hi])
+
+    def results(self) -> list[Any]:
+        """The chunks' results in row order (every chunk is done: its taker finished)."""
+        return [self._out[i] for i in range(len(self._bounds))]
 
 
 def _keypoint_array(kps: Any) -> np.ndarray:

@@ -1,8 +1,11 @@
 """Compiled inner loops of the verification, when numba is installed (``reloc[fast]``).
 
 Each kernel has a numpy twin in the module that uses it and gives the same answers
-(tested against it): the search by projection exactly, the normal equations of the
-pose refinement to rounding. ``enabled()`` says whether the kernels are used: numba
+(tested against it): the search by projection (projection, visibility and the two
+nearest keypoints) and the choice of the best reprojecting match give the same matches
+in the same order (their arithmetic is spelled out in the same order; only ``log`` and
+BLAS may round the last bit differently), the normal equations of the pose refinement
+agree to rounding. ``enabled()`` says whether the kernels are used: numba
 importable and ``$RELOC_KERNELS`` not ``numpy``. They are compiled on first use and
 cached on disk by numba (``cache=True``), and release the GIL.
 """
@@ -39,17 +42,29 @@ def _compiled() -> Any:
     return _numba_kernels
 
 
-def best_two(px: np.ndarray, py: np.ndarray, r: np.ndarray, pred: np.ndarray,
-             m_desc: np.ndarray, order: np.ndarray, left: np.ndarray, x0: int, y0: int,
-             band_px: float, tx: np.ndarray, ty: np.ndarray, t_oct: np.ndarray,
-             t_desc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per point (px, py) with radius r and predicted level pred, and descriptor m_desc
-    (8-byte words): the nearest and second nearest target by Hamming distance among
-    those within r at a level within 1 of pred (ties: first in band order), as
-    (best_j, best_d, second_j, second_d), j = -1 where there is none. The targets come
-    as the band table of ``reloc.localmap._BandTable`` (order, left, x0, y0)."""
-    return _compiled().best_two(px, py, r, pred, m_desc, order, left, int(x0), int(y0),
-                                   float(band_px), tx, ty, t_oct, t_desc)
+def best_two_projected(X: np.ndarray, dir_m: np.ndarray, level_m: np.ndarray,
+                       log_depth_m: np.ndarray, m_desc: np.ndarray, R_cam_world: np.ndarray,
+                       t_cam_world: np.ndarray, centre_world: np.ndarray, K: np.ndarray,
+                       image_size: tuple[int, int], min_cos: float, n_levels: int,
+                       scale_factor: float, radii_px: np.ndarray, table: Any,
+                       t_oct: np.ndarray, t_desc: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The search by projection of ``reloc.localmap.ProjectionSearch`` in one pass: per
+    map point X (M, 3) (world; mapped from direction dir_m, at level level_m with log
+    depth log_depth_m there; descriptor m_desc as 8-byte words), under the pose
+    (R_cam_world, t_cam_world; camera centre centre_world), the nearest and second
+    nearest target (query keypoint) by Hamming distance among those within
+    ``radii_px[pred]`` of its projection at a level within 1 of its predicted level
+    pred (ties: first in band order), as (best_j, best_d, second_j, second_d) (M,);
+    j = -1 where there is none or the point is not visible (``ProjectionSearch.project``).
+    ``table`` is the targets' ``reloc.localmap._BandTable``."""
+    w, h = image_size
+    return _compiled().best_two_projected(
+        X, dir_m, level_m, log_depth_m, m_desc, R_cam_world, t_cam_world, centre_world,
+        float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(w), float(h),
+        float(min_cos), int(n_levels), float(np.log(scale_factor)), radii_px, table.order,
+        table.left, int(table.x0), int(table.y0), float(table.band_px), table.x, table.y,
+        t_oct, t_desc)
 
 
 def normal_equations(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,
@@ -63,3 +78,17 @@ def normal_equations(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.nd
         X, uv, sig, w_pt, use, R_cam_world, t_cam_world, float(K[0, 0]), float(K[1, 1]),
         float(K[0, 2]), float(K[1, 2]), float(delta))
     return H, g, int(n)
+
+
+def best_reprojecting(q_idx: np.ndarray, points_world: np.ndarray, points_px: np.ndarray,
+                      R_cam_world: np.ndarray, t_cam_world: np.ndarray, K: np.ndarray
+                      ) -> np.ndarray:
+    """Of matches of query keypoints q_idx (P,) to world points (P, 3): per query
+    keypoint the match (its position in the P) whose point reprojects closest to the
+    keypoint's undistorted pixel ``points_px[q]`` (ties: the first; behind the camera
+    counts as +inf), in query keypoint order (``reloc.localmap.best_reprojecting``)."""
+    return _compiled().best_reprojecting(
+        np.ascontiguousarray(q_idx, np.int64), np.ascontiguousarray(points_world),
+        np.ascontiguousarray(points_px, np.float64), np.asarray(R_cam_world, np.float64),
+        np.asarray(t_cam_world, np.float64).reshape(3), float(K[0, 0]), float(K[1, 1]),
+        float(K[0, 2]), float(K[1, 2]), len(points_px))

@@ -5,7 +5,8 @@ inputs and outputs (timings in ``Localization.timings_ms``):
 
 1. extract   ORB with the map's settings; keypoints undistorted with the query camera.
              With ``threads >= 2`` the fine and coarse pyramid halves are extracted side
-             by side, each then searched in the index by its own thread.
+             by side and searched in the index as soon as they are: the coarse half by
+             the worker that extracted it, the fine half in chunks by both threads.
 2. retrieve  top-K candidate map frames by ratio-tested votes (``reloc.matching``).
 3. match     per candidate, in vote order: its full ratio-tested matches with a 3D point.
 4. verify    PnP + RANSAC on the candidate's matches gives a pose hypothesis; with at
@@ -392,9 +393,10 @@ class Localizer:
     def extract_overlapped(self, image: np.ndarray
                            ) -> tuple[QueryFeatures, tuple[np.ndarray, np.ndarray] | None]:
         """``extract``; with ``threads >= 2``, index retrieval and the ``grid`` detector,
-        each half of the pyramid (fine levels in this thread, coarse ones in a worker) is
-        searched in the index (one faiss thread each) by the thread that extracted it, as
-        soon as it is extracted. Returns the features and their k-NN lists (for
+        the features are searched in the index (one faiss thread per call) as soon as
+        they are extracted (``features.extract_overlapped``: the coarse levels by the
+        worker that extracts them, the fine levels in chunks by this thread and, once it
+        is free, the worker). Returns the features and their k-NN lists (for
         ``retrieve``), or None when they are not searched yet."""
         cfg, orb = self.config, self.data.orb_config
         if (cfg.threads < 2 or self.retriever is None
@@ -404,7 +406,7 @@ class Localizer:
         keypoints, desc, _, lists = features.extract_overlapped(
             image, orb, lambda d: self.retriever.search(d, cfg.knn, threads=1))
         knn = None
-        if lists:  # the halves' lists in row order: the same as one search of all rows
+        if lists:  # the chunks' lists in row order: the same as one search of all rows
             knn = (np.concatenate([d for d, _ in lists]), np.concatenate([r for _, r in lists]))
         return self._features(keypoints, desc), knn
 

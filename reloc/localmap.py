@@ -147,23 +147,26 @@ class ProjectionSearch:
         self.angle_m = kp[:, 3].astype(np.float64)
         self.log_depth_m = np.log(np.asarray(feats.depth_m[self.rows], np.float64))
         self.descriptors = np.ascontiguousarray(feats.descriptors[self.rows])
+        self.descriptors64 = self.descriptors.view(np.uint64)  # (M, 4) for the kernel
         self.table = query.band_table
 
     def project(self, R_cam_world: np.ndarray, t_cam_world: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Under a pose: mask (M,) of the points that may be matched (in front, inside
         the image, seen within 60 degrees of their mapped direction, at an existing
-        level), their pixels (M, 2) and predicted levels (M,) int."""
-        Xc = self.X @ R_cam_world.T + t_cam_world
-        z = Xc[:, 2]
+        level), their pixels (M, 2) and predicted levels (M,) int. (Spelled out term by
+        term, in the order of ``kernels.best_two_projected``.)"""
+        X, R, t = self.X, R_cam_world, t_cam_world
+        x, y, z = (X[:, 0] * R[i, 0] + X[:, 1] * R[i, 1] + X[:, 2] * R[i, 2] + t[i]
+                   for i in range(3))
         w, h = self.image_size
         K = self.K
-        centre_q = -R_cam_world.T @ t_cam_world
-        dq = self.X - centre_q
+        d = X - _centre(R_cam_world, t_cam_world)
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.stack([K[0, 0] * Xc[:, 0] / z + K[0, 2], K[1, 1] * Xc[:, 1] / z + K[1, 2]],
-                          axis=1)
-            cos = np.einsum("ij,ij->i", dq, self.dir_m) / np.linalg.norm(dq, axis=1)
+            uv = np.stack([K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]], axis=1)
+            cos = ((d[:, 0] * self.dir_m[:, 0] + d[:, 1] * self.dir_m[:, 1]
+                    + d[:, 2] * self.dir_m[:, 2])
+                   / np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]))
             level_f = self.level_m + (self.log_depth_m - np.log(z)) / np.log(self.scale_factor)
             ok = ((z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0)
                   & (uv[:, 1] < h) & (cos >= MIN_VIEW_COS) & (level_f > -1.0)
@@ -178,32 +181,34 @@ class ProjectionSearch:
         query = self.query
         if len(query) == 0 or len(self.rows) == 0:
             return np.zeros((0, 3), np.int64)
-        ok, uv, pred = self.project(R_cam_world, t_cam_world)
-        vis = np.flatnonzero(ok)
-        uv, pred = uv[vis], pred[vis]
-        radius = radius_px * self.scale_factor ** pred
-        q_oct = query.octave
+        radii = radius_px * self.scale_factor ** np.arange(self.n_levels)
         if kernels.enabled():
-            t = self.table
-            best_j, best_d, second_j, second_d = kernels.best_two(
-                np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]), radius, pred,
-                self.descriptors[vis].view(np.uint64),
-                t.order, t.left, t.x0, t.y0, BAND_PX, t.x, t.y, q_oct,
-                np.ascontiguousarray(query.descriptors).view(np.uint64))
+            best_j, best_d, second_j, second_d = kernels.best_two_projected(
+                self.X, self.dir_m, self.level_m, self.log_depth_m, self.descriptors64,
+                R_cam_world, t_cam_world, _centre(R_cam_world, t_cam_world), self.K,
+                self.image_size, MIN_VIEW_COS, self.n_levels, self.scale_factor, radii,
+                self.table, query.octave, np.ascontiguousarray(query.descriptors).view(np.uint64))
+            rows, angle_m = self.rows, self.angle_m
         else:
-            best_j, best_d, second_j, second_d = self._best_two(uv, radius, pred, vis)
+            ok, uv, pred = self.project(R_cam_world, t_cam_world)
+            vis = np.flatnonzero(ok)
+            best_j, best_d, second_j, second_d = self._best_two(uv[vis], radii[pred[vis]],
+                                                                pred[vis], vis)
+            rows, angle_m = self.rows[vis], self.angle_m[vis]
+        q_oct = query.octave
         has_second = second_j >= 0
         same_level = has_second & (q_oct[second_j] == q_oct[best_j])
         good = ((best_j >= 0) & (best_d <= max_distance)
                 & ~(same_level & (best_d >= ratio * second_d)))
         p = np.flatnonzero(good)
-        rot_ok = _rotation_consistent(query.angle_deg[best_j[p]], self.angle_m[vis[p]])
+        rot_ok = _rotation_consistent(query.angle_deg[best_j[p]], angle_m[p])
         p = p[rot_ok]
-        return np.stack([best_j[p], self.rows[vis[p]], best_d[p]], axis=1).astype(np.int64)
+        return np.stack([best_j[p], rows[p], best_d[p]], axis=1).astype(np.int64)
 
     def _best_two(self, uv: np.ndarray, radius: np.ndarray, pred: np.ndarray, vis: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """numpy twin of ``reloc.kernels.best_two`` over the visible points ``vis``."""
+        """numpy twin of ``reloc.kernels.best_two_projected`` over the visible points
+        ``vis`` (pixels uv, radii and predicted levels of those points)."""
         query = self.query
         n = len(vis)
         best_j, second_j = np.full(n, -1, np.int64), np.full(n, -1, np.int64)
@@ -240,12 +245,19 @@ def search_by_projection(
 BAND_PX = 8  # _BandTable: height of the bands the targets are sorted into
 
 
+def _centre(R_cam_world: np.ndarray, t_cam_world: np.ndarray) -> np.ndarray:
+    """Camera centre (3,) in the world frame."""
+    return -R_cam_world.T @ t_cam_world
+
+
 class _BandTable:
     """Targets (N, 2) pixels sorted into horizontal bands of ``BAND_PX`` and by x within
     a band, with a table ``left`` (bands, width): per band b and integer column c, the
     number of targets (in ``order``) before band b plus those of band b left of c. A
     disc then finds the targets of every band it touches by two look-ups (a superset,
     cut to the disc by the caller)."""
+
+    band_px = BAND_PX
 
     def __init__(self, targets: np.ndarray):
         self.x = np.ascontiguousarray(targets[:, 0], np.float64).reshape(-1)
@@ -346,6 +358,10 @@ def best_reprojecting(matches: np.ndarray, query: QueryFeatures, data: MapData, 
     differ by their depth noise; the pose picks the copy that fits it best)."""
     if len(matches) == 0:
         return matches.reshape(0, 3)
+    if kernels.enabled():
+        return matches[kernels.best_reprojecting(
+            matches[:, 0], data.features.points_world[matches[:, 1]], query.undist,
+            R_cam_world, t_cam_world, K)]
     err = reprojection_errors_px(data.features.points_world[matches[:, 1]],
                                  query.undist[matches[:, 0]], K, R_cam_world, t_cam_world)
     # one int64 key: query_idx, then the error's float32 bits (ordered as the non-negative

@@ -25,7 +25,7 @@ def background(fn: Callable[..., T], *args: Any, **kwargs: Any) -> Future[T]:
     pool's own threads, run it at once in that thread (a pool thread waiting for the
     pool could wait for ever)."""
     global _POOL
-    if threading.current_thread().name.startswith(_PREFIX):
+    if in_worker_thread():
         done: Future[T] = Future()
         try:
             done.set_result(fn(*args, **kwargs))
@@ -37,3 +37,9 @@ def background(fn: Callable[..., T], *args: Any, **kwargs: Any) -> Future[T]:
             _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
                                        thread_name_prefix=_PREFIX)
     return _POOL.submit(fn, *args, **kwargs)
+
+
+def in_worker_thread() -> bool:
+    """Whether the calling thread is one of the pool's (where ``background`` runs work
+    at once)."""
+    return threading.current_thread().name.startswith(_PREFIX)

@@ -90,3 +90,25 @@ def test_two_threads_extract_the_same_features(images):
         kps, _ = F._grid_keypoints(img, cfg)
         out, desc = cfg.create().compute(img, kps)
         assert np.array_equal(F._keypoint_array(out), k1) and np.array_equal(desc, d1)
+
+
+def test_overlapped_then_sees_every_row_once_in_order(images, monkeypatch):
+    """extract_overlapped runs ``then`` on chunks of the fine half (taken by both
+    threads) and on the coarse half: the results, in order, cover every row once, as
+    one call over all rows would; from a pool thread (where ``background`` runs inline)
+    it finishes too."""
+    import reloc.features as F
+    from reloc.workers import background
+
+    monkeypatch.setattr(F, "THEN_CHUNK", 16)
+    cfg = OrbConfig()
+    def then(desc):
+        return desc.astype(np.int64).sum(axis=1)
+
+    k1, d1 = extract(images[0], cfg, threads=1)
+    for run in (lambda: F.extract_overlapped(images[0], cfg, then),
+                lambda: background(F.extract_overlapped, images[0], cfg, then).result(60)):
+        kps, desc, n_fine, out = run()
+        assert np.array_equal(kps, k1) and np.array_equal(desc, d1)
+        assert 0 < n_fine < len(kps) and len(out) == -(-n_fine // 16) + 1
+        assert np.array_equal(np.concatenate(out), d1.astype(np.int64).sum(axis=1))

@@ -136,3 +136,22 @@ def test_compiled_search_equals_numpy(setup, monkeypatch, radius_px):
         out[mode] = search.search(*cam_from_world(_perturb(gt, 0.01, 0.5)), radius_px=radius_px)
     assert len(out["numpy"]) > 500
     assert np.array_equal(out["numba"], out["numpy"])
+
+
+def test_compiled_best_reprojecting_equals_numpy(setup, monkeypatch):
+    """The numba choice of the best reprojecting match per query keypoint equals numpy's,
+    on matches found in several views (so that keypoints have several candidates)."""
+    from reloc import kernels
+
+    assert kernels.enabled(), "numba is part of the test extra"
+    loc, feats, gt = setup
+    frames = localmap.local_frames(loc.data, gt, 0, max_frames=6)
+    R, t = cam_from_world(_perturb(gt, 0.01, 0.5))
+    m = localmap.ProjectionSearch(feats, loc.data, frames, loc.camera.K, (640, 480)).search(
+        R, t, radius_px=10.0)
+    out = {}
+    for mode in ("numba", "numpy"):
+        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+        out[mode] = localmap.best_reprojecting(m, feats, loc.data, loc.camera.K, R, t)
+    assert len(np.unique(m[:, 0])) == len(out["numpy"]) < len(m) - 100
+    assert np.array_equal(out["numba"], out["numpy"])
