@@ -262,7 +262,7 @@ def solve_pnp(
     ransac_px: float = 3.0, iterations: int = 300, confidence: float = 0.999,
     min_points: int = 6, refine: bool = True,
 ) -> PnPResult | None:
-    """PnP with RANSAC (P3P samples) then Levenberg-Marquardt refinement on the inliers.
+    """PnP with RANSAC (P3P samples) then least-squares refinement on the inliers.
 
     points_world (N, 3) metres, points_px (N, 2) undistorted pixels. Returns None
     if RANSAC finds no pose. The final inliers are re-selected with the refined pose.
@@ -284,11 +284,13 @@ def solve_pnp(
     R = cv2.Rodrigues(rvec)[0]
     t = tvec.reshape(3)
     if refine:
+        X, uv = obj.reshape(-1, 3), img.reshape(-1, 2)
         for _ in range(2):
-            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-            R = cv2.Rodrigues(rvec)[0]
-            t = tvec.reshape(3)
-            err = reprojection_errors_px(obj.reshape(-1, 3), img.reshape(-1, 2), K, R, t)
+            # least squares on the inliers: Gauss-Newton from the RANSAC pose
+            n = len(inl)
+            R, t, _ = _gauss_newton(X[inl], uv[inl], np.ones(n), np.ones(n), np.ones(n, bool),
+                                    R, t, K, np.inf, 10)
+            err = reprojection_errors_px(X, uv, K, R, t)
             new = np.flatnonzero(err <= ransac_px)
             if len(new) < 4:
                 return None
@@ -333,6 +335,81 @@ class RefinedPose:
         return float(np.sqrt(max(np.linalg.eigvalsh(c).max(), 0.0)))
 
 
+def _jacobian(Xu: np.ndarray, su: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(2n, 6) d(residual / sigma) / d(w, v) at camera-frame points Xu (n, 3) with
+    sigmas su (n,), for the left perturbation X_cam' = exp(w) X_cam + v."""
+    fx, fy = K[0, 0], K[1, 1]
+    x, y, iz = Xu[:, 0], Xu[:, 1], 1.0 / Xu[:, 2]
+    xz, yz = x * iz, y * iz
+    J = np.empty((len(Xu), 2, 6))
+    J[:, 0, 0] = -fx * xz * yz
+    J[:, 0, 1] = fx * (1.0 + xz * xz)
+    J[:, 0, 2] = -fx * yz
+    J[:, 0, 3] = fx * iz
+    J[:, 0, 4] = 0.0
+    J[:, 0, 5] = -fx * xz * iz
+    J[:, 1, 0] = -fy * (1.0 + yz * yz)
+    J[:, 1, 1] = fy * xz * yz
+    J[:, 1, 2] = fy * xz
+    J[:, 1, 3] = 0.0
+    J[:, 1, 4] = fy * iz
+    J[:, 1, 5] = -fy * yz * iz
+    J /= su[:, None, None]
+    return J.reshape(-1, 6)
+
+
+def _residuals(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, R: np.ndarray, t: np.ndarray,
+               K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (N, 3) and sigma-scaled pixel residuals (N, 2) (+inf rows
+    behind the camera)."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    Xc = X @ R.T + t
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.stack([fx * Xc[:, 0] / z + cx - uv[:, 0],
+                      fy * Xc[:, 1] / z + cy - uv[:, 1]], axis=1) / sig[:, None]
+    r[~(z > 1e-6)] = np.inf
+    return Xc, r
+
+
+def _gauss_newton(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarray,
+                  use: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, delta: float,
+                  iterations: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Up to ``iterations`` Gauss-Newton steps of the Huber-weighted (at ``delta``),
+    sigma-scaled reprojection error of the points ``use``; returns the pose and whether
+    the last step was below 0.1 urad / 0.1 um."""
+    compiled = kernels.enabled()
+    if compiled:
+        X, uv = np.ascontiguousarray(X), np.ascontiguousarray(uv)
+    for _ in range(iterations):
+        if compiled:  # the same normal equations as below, in one compiled loop
+            H, g, n_used = kernels.normal_equations(X, uv, sig, wts, use, R, t, K, delta)
+            if n_used < 4:
+                break
+        else:
+            Xc, r = _residuals(X, uv, sig, R, t, K)
+            ok = use & np.isfinite(r).all(axis=1)
+            if ok.sum() < 4:
+                break
+            Xu, ru, su = Xc[ok], r[ok], sig[ok]
+            J = _jacobian(Xu, su, K)
+            e = np.linalg.norm(ru, axis=1)
+            w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[ok]
+            wr = np.repeat(w, 2)
+            H = J.T @ (J * wr[:, None])
+            g = J.T @ (wr * ru.reshape(-1))
+        try:
+            step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        dR = cv2.Rodrigues(step[:3])[0]
+        R = dR @ R
+        t = dR @ t + step[3:]
+        if np.abs(step).max() < 1e-7:  # (0.1 urad, 0.1 um)
+            return R, t, True
+    return R, t, False
+
+
 def refine_pose(
     points_world: np.ndarray, points_px: np.ndarray, K: np.ndarray, R_cam_world: np.ndarray,
     t_cam_world: np.ndarray, *, sigma_px: np.ndarray | float = 1.0, chi2: float = 5.991,
@@ -354,73 +431,11 @@ def refine_pose(
     wts = np.ascontiguousarray(np.broadcast_to(np.asarray(weights, np.float64), (len(X),)))
     R = np.asarray(R_cam_world, np.float64).copy()
     t = np.asarray(t_cam_world, np.float64).reshape(3).copy()
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     delta = np.sqrt(chi2)
     inl = np.ones(len(X), bool)
-
-    def jacobian(Xu: np.ndarray, su: np.ndarray) -> np.ndarray:
-        """(2n, 6) d(residual / sigma) / d(w, v) at camera-frame points Xu, for the left
-        perturbation X_cam' = exp(w) X_cam + v."""
-        x, y, iz = Xu[:, 0], Xu[:, 1], 1.0 / Xu[:, 2]
-        xz, yz = x * iz, y * iz
-        J = np.empty((len(Xu), 2, 6))
-        J[:, 0, 0] = -fx * xz * yz
-        J[:, 0, 1] = fx * (1.0 + xz * xz)
-        J[:, 0, 2] = -fx * yz
-        J[:, 0, 3] = fx * iz
-        J[:, 0, 4] = 0.0
-        J[:, 0, 5] = -fx * xz * iz
-        J[:, 1, 0] = -fy * (1.0 + yz * yz)
-        J[:, 1, 1] = fy * xz * yz
-        J[:, 1, 2] = fy * xz
-        J[:, 1, 3] = 0.0
-        J[:, 1, 4] = fy * iz
-        J[:, 1, 5] = -fy * yz * iz
-        J /= su[:, None, None]
-        return J.reshape(-1, 6)
-
-    def residuals(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        Xc = X @ R.T + t
-        z = Xc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.stack([fx * Xc[:, 0] / z + cx - uv[:, 0],
-                          fy * Xc[:, 1] / z + cy - uv[:, 1]], axis=1) / sig[:, None]
-        r[~(z > 1e-6)] = np.inf
-        return Xc, r
-
-    compiled = kernels.enabled()
-    if compiled:
-        X, uv = np.ascontiguousarray(X), np.ascontiguousarray(uv)
     for _ in range(rounds):
-        converged = False
-        for _ in range(iterations):
-            if compiled:  # the same normal equations as below, in one compiled loop
-                H, g, n_used = kernels.normal_equations(X, uv, sig, wts, inl, R, t, K, delta)
-                if n_used < 4:
-                    break
-            else:
-                Xc, r = residuals(R, t)
-                use = inl & np.isfinite(r).all(axis=1)
-                if use.sum() < 4:
-                    break
-                Xu, ru, su = Xc[use], r[use], sig[use]
-                J = jacobian(Xu, su)
-                e = np.linalg.norm(ru, axis=1)
-                w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[use]
-                wr = np.repeat(w, 2)
-                H = J.T @ (J * wr[:, None])
-                g = J.T @ (wr * ru.reshape(-1))
-            try:
-                step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
-            except np.linalg.LinAlgError:
-                break
-            dR = cv2.Rodrigues(step[:3])[0]
-            R = dR @ R
-            t = dR @ t + step[3:]
-            if np.abs(step).max() < 1e-7:  # (0.1 urad, 0.1 um)
-                converged = True
-                break
-        _, r = residuals(R, t)
+        R, t, converged = _gauss_newton(X, uv, sig, wts, inl, R, t, K, delta, iterations)
+        _, r = _residuals(X, uv, sig, R, t, K)
         with np.errstate(invalid="ignore"):
             new_inl = (r ** 2).sum(axis=1) <= chi2
         settled = converged and np.array_equal(new_inl, inl)
@@ -429,16 +444,27 @@ def refine_pose(
             break
     cov = np.full((6, 6), np.inf)
     if inl.sum() >= 4:
-        Xc, r = residuals(R, t)
-        J = jacobian(Xc[inl], sig[inl])
-        wi = np.repeat(wts[inl], 2)
+        _, r = _residuals(X, uv, sig, R, t, K)
+        info = _information(X, uv, sig, wts, inl, R, t, K)
         dof = max(2 * float(wts[inl].sum()) - 6, 1.0)
         try:
-            cov = np.linalg.inv(J.T @ (J * wi[:, None])) * float(
+            cov = np.linalg.inv(info) * float(
                 (wts[inl] * (r[inl] ** 2).sum(axis=1)).sum()) / dof
         except np.linalg.LinAlgError:
             pass
     return RefinedPose(R, t, inl, cov)
+
+
+def _information(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarray,
+                 use: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """J^T diag(wts) J (6, 6) of the sigma-scaled residuals of the points ``use`` (all in
+    front of the camera): the normal equations without a robust kernel."""
+    if kernels.enabled():
+        return kernels.normal_equations(np.ascontiguousarray(X), np.ascontiguousarray(uv),
+                                        sig, wts, use, R, t, K, np.inf)[0]
+    Xc, _ = _residuals(X[use], uv[use], sig[use], R, t, K)
+    J = _jacobian(Xc, sig[use], K)
+    return J.T @ (J * np.repeat(wts[use], 2)[:, None])
 
 
 # ------------------------------------------------------------- homography / essential

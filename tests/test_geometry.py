@@ -297,3 +297,5 @@ def test_refine_pose_compiled_equals_numpy(monkeypatch):
     assert a.inliers[40:].mean() > 0.95
     np.testing.assert_allclose(a.R_cam_world, b.R_cam_world, atol=1e-10)
     np.testing.assert_allclose(a.t_cam_world, b.t_cam_world, atol=1e-10)
+    np.testing.assert_allclose(a.cov, b.cov, rtol=1e-8)
+    assert 0 < a.position_std_m < 0.05
