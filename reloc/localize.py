@@ -316,6 +316,9 @@ class Localizer:
         watch = _Stopwatch()
         feats, knn_lists = self.extract_overlapped(query.image)
         watch.lap("extract")
+        if self.config.threads >= 2 and self.config.local_map and len(feats):
+            # the verification's look-up table, built while retrieve and match run
+            background(getattr, feats, "band_table")
         cands = (self.retrieve(feats, knn_lists) if len(feats) >= self.config.min_keypoints
                  else [])
         watch.lap("retrieve")
