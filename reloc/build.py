@@ -240,14 +240,13 @@ def _start_pool(jobs: int) -> ProcessPoolExecutor:
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
-    """Stop at once (Ctrl-C, or a worker's error): terminate the workers instead of
-    waiting for the queued frames. Futures are not cancelled first -- Python 3.11's
-    pool then fails with InvalidStateError in its manager thread."""
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
-        with contextlib.suppress(Exception):
-            proc.terminate()
+    """Stop soon (Ctrl-C, SIGTERM, or a worker's error): the queued chunks are cancelled,
+    the running ones (at most ``_MAX_CHUNK_FRAMES`` frames, a fraction of a second) end
+    and the workers exit. (Terminating them instead could kill one while it sends its
+    result; the pool's manager thread then waits for ever for the rest of the message,
+    and the process hangs on its way out.)"""
     with contextlib.suppress(Exception):
-        pool.shutdown(wait=True)
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run(
