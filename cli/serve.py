@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import ipaddress
 import logging
 import sys
@@ -71,7 +72,11 @@ def _access_log(enabled: bool) -> None:
               help="Address to listen on; other than loopback needs --token-file or --insecure.")
 @click.option("--port", type=click.IntRange(min=1, max=65535), default=8765, show_default=True)
 @click.option("--workers", type=click.IntRange(min=1, max=64), default=2, show_default=True,
-              help="Queries run at the same time (threads sharing the map).")
+              help="Queries run at the same time: worker processes sharing the "
+              "memory-mapped map (1: a thread of the server process).")
+@click.option("--in-process", is_flag=True,
+              help="Run the workers as threads of the server process: one copy of the "
+              "index and the interpreter, but several workers contend for the GIL.")
 @click.option("--queue", type=click.IntRange(min=0, max=10_000), default=8, show_default=True,
               help="Requests waiting for a worker; beyond it: 503 with Retry-After.")
 @click.option("--max-body-mb", type=FiniteFloatRange(min=0.0, min_open=True, max=1024.0),
@@ -92,7 +97,7 @@ def _access_log(enabled: bool) -> None:
 @matching_options
 @click.option("--no-access-log", is_flag=True, help="No JSON access-log lines on stderr.")
 @verbosity_options
-def serve_cmd(map_path, host, port, workers, queue, max_body_mb, timeout_s, token_file,
+def serve_cmd(map_path, host, port, workers, in_process, queue, max_body_mb, timeout_s, token_file,
               insecure, certfile, keyfile, camera, retrieval, no_access_log, **settings):
     """Serve localization over HTTP: POST /v1/localize, GET /v1/health, GET /v1/map, /docs.
 
@@ -117,11 +122,13 @@ def serve_cmd(map_path, host, port, workers, queue, max_body_mb, timeout_s, toke
     cam = resolve_camera(camera) if camera else None
     serve_config = ServeConfig(workers=workers, queue=queue,
                                max_body_bytes=int(max_body_mb * 2**20), timeout_s=timeout_s,
-                               token=token)
+                               token=token, processes=False if in_process else None)
     _access_log(not no_access_log)
     if not _quiet():
         click.echo(f"reloc serve: {map_path} on {'https' if certfile else 'http'}://{host}:"
                    f"{port} (workers {workers}, queue {queue}"
                    + (", token required)" if token else ")"), err=True)
-    run_server(lambda: load_localizer(map_path, config, cam), map_path, serve_config,
+    # picklable: with several workers each worker process loads the map with it
+    load = functools.partial(load_localizer, map_path, config, cam)
+    run_server(load, map_path, serve_config,
                host=host, port=port, certfile=certfile, keyfile=keyfile)

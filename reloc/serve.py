@@ -1,17 +1,18 @@
 """``reloc serve``: the query pipeline as a long-lived HTTP service (FastAPI on uvicorn).
 
 A device that lost tracking cannot start a process and load a map per frame. The
-service loads the map once (in the background: ``GET /v1/health`` is 503 until it is
-ready) and answers ``POST /v1/localize`` with exactly the JSON of ``reloc query --json``
-(``dumps_localization``); ``GET /v1/map`` is ``reloc info --json`` (``describe_map``).
-Queries run in one process on a pool of ``workers`` threads around one ``Localizer``:
-it keeps no per-query state, OpenCV detectors are per thread (``reloc.features``), and
-ORB, faiss and the large numpy operations release the GIL, while the memory-mapped map
-is shared by construction. Processes would each hold the index and the interpreter.
-Admission is bounded (``workers`` running plus ``queue`` waiting, else 503 with
-``Retry-After``); bodies are capped; every bad input is a 4xx ``{"error", "where"}``.
-Per-request settings are ``reloc.settings.QUERY_SETTINGS``. Each request is logged as
-one JSON line on the ``reloc.serve.access`` logger. Needs the ``serve`` extra.
+service loads the map once per worker (in the background: ``GET /v1/health`` is 503
+until every worker is ready) and answers ``POST /v1/localize`` with exactly the JSON of
+``reloc query --json`` (``dumps_localization``); ``GET /v1/map`` is ``reloc info --json``
+(``describe_map``). This process holds HTTP, auth, admission and the access log; with
+``workers > 1`` the queries run in that many worker processes (``reloc.servepool``: the
+memory-mapped map shared through the page cache, a dead worker replaced), because in
+one process the GIL-bound parts of concurrent queries and the event loop contend;
+``workers = 1`` runs them in a thread here. Admission is bounded (``workers`` running
+plus ``queue`` waiting, else 503 with ``Retry-After``); bodies are capped; every bad
+input is a 4xx ``{"error", "where"}``. Per-request settings are
+``reloc.settings.QUERY_SETTINGS``. Each request is logged as one JSON line on the
+``reloc.serve.access`` logger. Needs the ``serve`` extra.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import logging
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,11 @@ class ServeConfig:
     timeout_s: float = 30.0
     retry_after_s: int = 1
     token: str | None = None  # bearer token every request must carry
+    processes: bool | None = None  # queries in worker processes; None: when workers > 1
+
+    @property
+    def use_processes(self) -> bool:
+        return self.workers > 1 if self.processes is None else self.processes
 
     def __post_init__(self) -> None:
         if self.workers < 1 or self.queue < 0 or self.max_body_bytes < 1 \
@@ -77,57 +83,46 @@ class HTTPError(Exception):
 
 
 class Service:
-    """The loaded map, the worker pool and the admission count behind the app.
+    """The query pool, the admission count and the health behind the app.
 
-    ``load`` returns the ``Localizer``; it runs in a thread started by ``start`` so the
-    server answers (503) while the map loads. ``on_load_error`` is called with the
+    ``load`` returns the ``Localizer``. With ``workers > 1`` (``config.processes``) it
+    runs in each worker process (so it must be picklable: a module-level function or a
+    ``functools.partial``), else in a thread of this process; ``start`` begins it, so
+    the server answers (503) while the map loads. ``on_load_error`` is called with the
     exception if loading fails (``run_server`` stops the server then)."""
 
     def __init__(self, load: Callable[[], Any], map_path: str | Path, config: ServeConfig,
                  on_load_error: Callable[[BaseException], None] | None = None):
+        from reloc.servepool import ProcessPool, ThreadPool
+
         self.config = config
         self.map_path = Path(map_path)
-        self._load = load
-        self._on_load_error = on_load_error
-        self.localizer: Any = None
-        self.map_info: dict[str, Any] | None = None
-        self.load_error: BaseException | None = None
-        self.load_s: float | None = None
         self._lock = threading.Lock()
         self.admitted = 0  # running or waiting
-        self.pool = ThreadPoolExecutor(max_workers=config.workers,
-                                       thread_name_prefix="reloc-serve",
-                                       initializer=_worker_init, initargs=(config.workers,))
+        pool = ProcessPool if config.use_processes else ThreadPool
+        self.pool = pool(load, self.map_path, config.workers, on_load_error)
 
     # ----------------------------------------------------------------- lifecycle
 
     def start(self) -> None:
-        threading.Thread(target=self._load_map, name="reloc-serve-load", daemon=True).start()
-
-    def _load_map(self) -> None:
-        from reloc.mapdb import describe_map
-
-        t0 = time.perf_counter()
-        try:
-            localizer = self._load()
-            self.map_info = describe_map(localizer.data, self.map_path)
-        except BaseException as exc:  # noqa: BLE001 - reported through health and the CLI
-            self.load_error = exc
-            logger.error("cannot load the map: %s", exc)
-            if self._on_load_error is not None:
-                self._on_load_error(exc)
-            return
-        self.load_s = time.perf_counter() - t0
-        self.localizer = localizer  # last: its presence means ready
-        logger.info("map %s loaded in %.2f s; %d workers, queue %d", self.map_path,
-                    self.load_s, self.config.workers, self.config.queue)
+        self.pool.start()
 
     @property
     def ready(self) -> bool:
-        return self.localizer is not None
+        """Queries are accepted: every worker has loaded the map (a worker being
+        replaced later leaves its queries to the others)."""
+        return self.pool.started
+
+    @property
+    def map_info(self) -> dict[str, Any] | None:
+        return self.pool.map_info
+
+    @property
+    def load_error(self) -> BaseException | None:
+        return self.pool.load_error
 
     def close(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        self.pool.close()
 
     # ----------------------------------------------------------------- admission
 
@@ -147,37 +142,21 @@ class Service:
             self.admitted -= 1
 
     def health(self) -> tuple[int, dict[str, Any]]:
-        status = "ready" if self.ready else ("failed" if self.load_error else "loading")
+        """200 while every worker is ready, else 503 (loading, failed, or a worker
+        being replaced)."""
+        n_ready = self.pool.n_ready
+        all_ready = self.ready and n_ready == self.config.workers
+        status = ("ready" if all_ready else "failed" if self.load_error
+                  else "replacing a worker" if self.ready else "loading")
         body: dict[str, Any] = {"status": status, "admitted": self.admitted,
-                                "capacity": self.capacity, "workers": self.config.workers}
+                                "capacity": self.capacity, "workers": self.config.workers,
+                                "workers_ready": n_ready, "worker_mode": self.pool.mode,
+                                "worker_pids": self.pool.pids()}
         if self.load_error is not None:
             body["error"] = str(self.load_error)
-        return (200 if self.ready else 503), body
+        return (200 if all_ready else 503), body
 
     # ------------------------------------------------------------------- queries
-
-    def localize_bytes(self, data: bytes, name: str, timestamp_s: float | None,
-                       settings: dict[str, Any]) -> str:
-        """One query in a worker thread: decode, localize, the JSON line. Raises HTTPError."""
-        from reloc.images import decode_gray
-        from reloc.localize import QueryInput
-
-        localizer = self.localizer
-        cam = localizer.camera
-        try:
-            image = decode_gray(data, (cam.width, cam.height), where=name or "image")
-        except ImageSizeError as exc:
-            raise HTTPError.from_reloc(422, exc) from None
-        except ImageError as exc:
-            raise HTTPError.from_reloc(400, exc) from None
-        if settings:
-            try:
-                config = apply_settings(localizer.config, settings)
-            except ValueError as exc:  # a combination LocalizeConfig refuses
-                raise HTTPError(422, str(exc), "settings") from None
-            localizer = localizer.with_config(config)
-        result = localizer.localize(QueryInput(image, name=name, timestamp_s=timestamp_s))
-        return result.to_json()
 
     async def submit(self, data: bytes, name: str, timestamp_s: float | None,
                      settings: dict[str, Any]) -> str:
@@ -186,7 +165,7 @@ class Service:
                             "/v1/localize", "retry later",
                             headers={"Retry-After": str(self.config.retry_after_s)})
         try:
-            fut = self.pool.submit(self.localize_bytes, data, name, timestamp_s, settings)
+            fut = self.pool.submit(data, name, timestamp_s, settings)
         except RuntimeError:  # the pool is shut down: the server is stopping
             self._release()
             raise HTTPError(503, "shutting down", "/v1/localize") from None
@@ -198,19 +177,27 @@ class Service:
                             "/v1/localize", "retry later or raise --timeout-s") from None
 
 
-def _worker_init(workers: int) -> None:
-    """faiss threads of a worker thread: the cores shared among the workers (OpenMP keeps
-    the count per thread, and a thread started outside OpenMP gets all cores). With
-    several workers OpenCV runs single-threaded too (its thread pool is per process):
-    the requests, not one request's pixels, are what runs side by side."""
-    import cv2
+def localize_bytes(localizer: Any, data: bytes, name: str, timestamp_s: float | None,
+                   settings: dict[str, Any]) -> str:
+    """One query (in a worker): decode, localize, the JSON line. Raises HTTPError."""
+    from reloc.images import decode_gray
+    from reloc.localize import QueryInput
 
-    from reloc.index import set_num_threads, use_default_threads
-
-    n = use_default_threads()
-    if workers > 1:
-        set_num_threads(max(1, n // workers))
-        cv2.setNumThreads(1)
+    cam = localizer.camera
+    try:
+        image = decode_gray(data, (cam.width, cam.height), where=name or "image")
+    except ImageSizeError as exc:
+        raise HTTPError.from_reloc(422, exc) from None
+    except ImageError as exc:
+        raise HTTPError.from_reloc(400, exc) from None
+    if settings:
+        try:
+            config = apply_settings(localizer.config, settings)
+        except ValueError as exc:  # a combination LocalizeConfig refuses
+            raise HTTPError(422, str(exc), "settings") from None
+        localizer = localizer.with_config(config)
+    result = localizer.localize(QueryInput(image, name=name, timestamp_s=timestamp_s))
+    return result.to_json()
 
 
 def _bearer_ok(header: str | None, token: str) -> bool:

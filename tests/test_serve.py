@@ -242,8 +242,12 @@ def test_bad_input_is_a_4xx_json_error(server, images):
 def test_token_required_when_given(tmp_path, fr1_map, images, reference):
     token_file = tmp_path / "token"
     token_file.write_text("s3cret-token\n")
-    s = Server(tmp_path, fr1_map, "--token-file", str(token_file), token="s3cret-token")
+    # (and the two workers as threads of the server: the same answers)
+    s = Server(tmp_path, fr1_map, "--token-file", str(token_file), "--in-process",
+               token="s3cret-token")
     try:
+        health = httpx.get(s.url + "/v1/health", headers=s.headers).json()
+        assert health["worker_mode"] == "threads" and health["workers"] == 2
         path = images[2]
         for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret-token"}):
             r = httpx.post(s.url + "/v1/localize", files={"image": ("q.png", path.read_bytes())},
@@ -271,6 +275,19 @@ def test_non_loopback_address_needs_a_token_or_insecure(tmp_path):
 
 
 # ------------------------------------------------------------ load, shutdown
+
+
+def _health(s: Server) -> tuple[int, dict]:
+    r = httpx.get(s.url + "/v1/health", timeout=10)
+    return r.status_code, r.json()
+
+
+def _wait_admitted(s: Server, n: int) -> None:
+    """Until ``s`` has ``n`` requests running or queued (at most 30 s)."""
+    deadline = time.monotonic() + 30
+    while _health(s)[1]["admitted"] < n:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
 
 
 @pytest.fixture(scope="module")
@@ -309,10 +326,7 @@ def test_sigterm_finishes_requests_in_flight_and_refuses_new_ones(slow_server, i
     out: list = []
     t = threading.Thread(target=lambda: out.append(slow_server.post(image, **SLOW)))
     t.start()
-    deadline = time.monotonic() + 30
-    while httpx.get(slow_server.url + "/v1/health").json()["admitted"] < 1:
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
+    _wait_admitted(slow_server, 1)
     slow_server.proc.send_signal(signal.SIGTERM)
     time.sleep(0.3)
     assert t.is_alive(), "the slow request finished before the refusal could be checked"
@@ -322,6 +336,111 @@ def test_sigterm_finishes_requests_in_flight_and_refuses_new_ones(slow_server, i
     assert out and out[0].status_code == 200 and out[0].json()["status"] == "no_match"
     assert slow_server.proc.wait(30) == 143  # reloc's exit code for SIGTERM
     assert "Traceback" not in slow_server.stderr()
+
+
+# ------------------------------------------------------------ worker processes
+
+
+@pytest.fixture(scope="module")
+def pool_server(tmp_path_factory, fr1_map: Path):
+    s = Server(tmp_path_factory.mktemp("pool"), fr1_map, "--retrieval", "exact",
+               "--workers", "2", "--queue", "2")
+    yield s
+    s.stop()
+
+
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _descendants(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            out += [int(child), *_descendants(int(child))]
+    return out
+
+
+def test_a_killed_worker_fails_its_request_and_is_replaced(pool_server, images):
+    status, health = _health(pool_server)
+    assert status == 200 and health["worker_mode"] == "processes"
+    old = health["worker_pids"]
+    assert len(old) == 2 and all(_running(p) for p in old)
+    image = images[0].read_bytes()
+    before = pool_server.post(image, name="a.png")
+    assert before.status_code == 200 and before.json()["status"] == "localized"
+    out: list = []
+    threads = [threading.Thread(target=lambda: out.append(pool_server.post(images[3].read_bytes(),
+                                                                           **SLOW)))
+               for _ in range(2)]
+    for t in threads:
+        t.start()
+    _wait_admitted(pool_server, 2)
+    time.sleep(0.3)  # both queries are in the workers
+    os.kill(old[0], signal.SIGKILL)
+    seen = []
+    deadline = time.monotonic() + 60
+    while True:
+        status, health = _health(pool_server)
+        seen.append((status, health["status"], health["workers_ready"]))
+        if status == 200:
+            break
+        assert time.monotonic() < deadline, seen
+        time.sleep(0.02)
+    for t in threads:
+        t.join(60)
+    # the killed worker's request: a clear 503; the other one's: its real answer
+    by_status = sorted(out, key=lambda r: r.status_code)
+    assert [r.status_code for r in by_status] == [200, 503], [r.text for r in out]
+    assert by_status[0].json()["status"] == "no_match"
+    died = by_status[1].json()
+    assert died["error"] == (f"worker process {old[0]} died (killed by signal 9) while "
+                             "answering this request")
+    assert died["where"] == "/v1/localize" and by_status[1].headers["retry-after"] == "1"
+    # health was 503 while the replacement loaded the map, then 200 with a new process
+    assert (503, "replacing a worker", 1) in seen
+    new = health["worker_pids"]
+    assert len(new) == 2 and old[0] not in new and old[1] in new and not _running(old[0])
+    # the replacement answers as the others did, side by side with them
+    again: list = []
+    threads = [threading.Thread(target=lambda: again.append(pool_server.post(image,
+                                                                             name="a.png")))
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert [r.status_code for r in again] == [200] * 4
+    assert all(_without_timings(r.json()) == _without_timings(before.json()) for r in again)
+    assert "Traceback" not in pool_server.stderr()
+
+
+def test_sigterm_stops_the_worker_processes(pool_server, images):
+    workers = _health(pool_server)[1]["worker_pids"]
+    children = _descendants(pool_server.proc.pid)
+    assert set(workers) <= set(children) and all(_running(p) for p in workers)
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(pool_server.post(images[3].read_bytes(),
+                                                                    **SLOW)))
+    t.start()
+    _wait_admitted(pool_server, 1)
+    time.sleep(0.2)
+    pool_server.proc.send_signal(signal.SIGTERM)
+    t.join(60)
+    assert out and out[0].status_code == 200 and out[0].json()["status"] == "no_match"
+    assert pool_server.proc.wait(60) == 143
+    deadline = time.monotonic() + 10
+    while any(_running(p) for p in children):  # no orphans: the workers, the tracker
+        assert time.monotonic() < deadline, [p for p in children if _running(p)]
+        time.sleep(0.05)
+    assert "Traceback" not in pool_server.stderr()
 
 
 # ----------------------------------------------------- in-process: load, timeout
@@ -344,7 +463,7 @@ def _blocking_app(tmp_path, monkeypatch, *, block_load=None, block_query=None, *
             assert block_load.wait(30)
         return localizer
 
-    service = Service(load, map_file, ServeConfig(**config))
+    service = Service(load, map_file, ServeConfig(processes=False, **config))
     return service, create_app(service)
 
 
@@ -372,7 +491,7 @@ def test_health_is_503_until_the_map_is_loaded(tmp_path, monkeypatch):
         while client.get("/v1/health").status_code != 200:
             assert time.monotonic() < deadline
             time.sleep(0.01)
-        assert client.get("/v1/map").json() == describe_map(service.localizer.data,
+        assert client.get("/v1/map").json() == describe_map(service.pool.localizer.data,
                                                             tmp_path / "fake.h5")
         r = client.post("/v1/localize", content=_png(), headers={"Content-Type": "image/png"})
         assert r.status_code == 200 and r.json()["status"] == "no_match"
@@ -409,8 +528,9 @@ def test_a_map_that_cannot_be_loaded_is_reported(tmp_path):
     def load():
         raise MapError("not an HDF5 file", where=tmp_path / "bad.h5")
 
-    service = Service(load, tmp_path / "bad.h5", ServeConfig(), on_load_error=stopped.append)
-    service._load_map()
+    service = Service(load, tmp_path / "bad.h5", ServeConfig(processes=False),
+                      on_load_error=stopped.append)
+    service.pool._load_map()
     status, body = service.health()
     assert status == 503 and body["status"] == "failed" and "not an HDF5 file" in body["error"]
     assert isinstance(stopped[0], MapError)
