@@ -7,7 +7,12 @@ threads (``reloc.client.ServiceClient``, one request at a time) cycles through t
 frames for ``--seconds``; every answer is checked against the frame's ground truth
 (localized within 5 cm, else counted in ``wrong``). Reported per N: throughput
 (answers/s), p50/p95/p99 latency as the client sees it, errors (non-200 or no answer),
-and the server's resident memory (psutil, else /proc VmRSS) before and after.
+the CPU time of the server (all its processes) and of the client threads (this
+process: they share the cores with the server) per answer, and the server's memory
+after the warm-up (until it is steady, ``warm_up``) and at the end, summed over the
+server and its worker processes:
+PSS (shared pages such as the memory-mapped map counted once; /proc smaps_rollup),
+and RSS for comparison.
 Baseline in the same run: the same frames through ``reloc query --jobs 2 --json``
 (a process per batch), end to end and without its start-up (the batch of 1 subtracted).
 
@@ -17,6 +22,8 @@ Baseline in the same run: the same frames through ``reloc query --jobs 2 --json`
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import socket
 import subprocess
 import sys
@@ -37,17 +44,54 @@ from benchmarks.common import (
 WRONG_M = 0.05
 
 
-def rss_bytes(pid: int) -> int:
-    """Resident set size of process ``pid``."""
-    try:
-        import psutil
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (the server, its worker processes, their helpers)."""
+    out = [pid]
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            children = (task / "children").read_text().split()
+        except OSError:  # the thread ended
+            continue
+        for child in children:
+            out += process_tree(int(child))
+    return out
 
-        return int(psutil.Process(pid).memory_info().rss)
-    except ImportError:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-        raise RuntimeError("no VmRSS") from None
+
+def memory_bytes(pid: int) -> dict[str, int]:
+    """Memory of ``pid`` and its descendants: the sum of PSS (a page shared by k
+    processes, such as the memory-mapped map, counts 1/k in each, so once in all; split
+    into anonymous memory and file pages, the map among them) and, for comparison, the
+    sum of RSS (shared pages counted in every process)."""
+    total = {"pss": 0, "pss_anon": 0, "pss_file": 0, "rss": 0, "processes": 0}
+    for p in process_tree(pid):
+        try:
+            text = Path(f"/proc/{p}/smaps_rollup").read_text()
+        except OSError:  # it ended meanwhile
+            continue
+        fields = {ln.split(":")[0]: ln.split()[1] for ln in text.splitlines()[1:]}
+        for key in ("pss", "pss_anon", "pss_file", "rss"):
+            total[key] += int(fields[key.title()]) * 1024
+        total["processes"] += 1
+    return total
+
+
+def cpu_s(pid: int) -> float:
+    """CPU time (user + system) of ``pid`` and its live descendants, seconds."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for p in process_tree(pid):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])
+    return total / tick
+
+
+def own_cpu_s() -> float:
+    """CPU time of this process (the client threads), seconds."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def _free_port() -> int:
@@ -56,14 +100,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(map_path: Path, workers: int, queue: int) -> tuple[subprocess.Popen, str]:
+def start_server(map_path: Path, workers: int, queue: int, in_process: bool = False
+                 ) -> tuple[subprocess.Popen, str]:
     from reloc.client import ServiceClient
     from reloc.errors import ServiceError
 
     port = _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "reloc", "serve", "--map", str(map_path),
                              "--port", str(port), "--workers", str(workers), "--queue",
-                             str(queue), "--no-access-log", "-q"])
+                             str(queue), "--no-access-log", "-q",
+                             *(["--in-process"] if in_process else [])])
     url = f"http://127.0.0.1:{port}"
     client = ServiceClient(url, timeout_s=5)
     deadline = time.monotonic() + 120
@@ -129,6 +175,22 @@ def load_level(url: str, frames: list[tuple[bytes, object]], n_clients: int,
             "p99_ms": percentile(latencies_ms, 99), **counts}
 
 
+def warm_up(url: str, frames: list[tuple[bytes, object]], clients: int, pid: int,
+            round_s: float = 5.0, max_rounds: int = 12) -> dict:
+    """Rounds of ``clients`` clients until the server's memory (PSS) grew by less than
+    0.5 % in a round (at least two rounds): each worker maps the pages of the map its
+    queries read, so memory rises until every worker has seen the frames; growth after
+    that would be a leak."""
+    before, answers = memory_bytes(pid)["pss"], 0
+    for k in range(1, max_rounds + 1):
+        answers += load_level(url, frames, clients, round_s)["answers"]
+        after = memory_bytes(pid)["pss"]
+        if k >= 2 and after < before * 1.005:
+            break
+        before = after
+    return {"seconds": k * round_s, "answers": answers}
+
+
 def cli_baseline(map_path: Path, paths: list[Path], jobs: int = 2) -> dict:
     """``reloc query --jobs N --json`` over ``paths``: wall time of the batch and of one
     image (start-up and map load), and the rate without the start-up."""
@@ -155,6 +217,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--queue", type=int, default=32,
                     help="server queue: above the largest client count, so none is refused")
+    ap.add_argument("--in-process", action="store_true",
+                    help="the workers as threads of the server process (for comparison)")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR / "serve.json")
     args = ap.parse_args(argv)
     args.workdir.mkdir(parents=True, exist_ok=True)
@@ -167,15 +231,25 @@ def main(argv: list[str] | None = None) -> None:
     paths = [Path(data.sequence_dir) / r for r in data.heldout.rgb]
     frames = [(p.read_bytes(), data.heldout.t_world_cam[i]) for i, p in enumerate(paths)]
 
-    proc, url = start_server(map_path, args.workers, args.queue)
+    proc, url = start_server(map_path, args.workers, args.queue, args.in_process)
     try:
-        load_level(url, frames, args.workers, min(5.0, args.seconds))  # warm-up
-        rss_start = rss_bytes(proc.pid)
+        mem_loaded = memory_bytes(proc.pid)
+        warmup = warm_up(url, frames, args.workers, proc.pid)
+        mem_start = memory_bytes(proc.pid)
         rows = []
         for n in levels:
-            rows.append(load_level(url, frames, n, args.seconds))
-            print(f"{n} clients: {rows[-1]['throughput_qps']:.1f} q/s", file=sys.stderr)
-        rss_end = rss_bytes(proc.pid)
+            server_cpu, client_cpu = cpu_s(proc.pid), own_cpu_s()
+            row = load_level(url, frames, n, args.seconds)
+            server_cpu, client_cpu = cpu_s(proc.pid) - server_cpu, own_cpu_s() - client_cpu
+            answers = max(row["answers"], 1)
+            row.update(server_cpu_ms_per_query=1e3 * server_cpu / answers,
+                       client_cpu_ms_per_query=1e3 * client_cpu / answers,
+                       server_cores=server_cpu / row["seconds"],
+                       client_cores=client_cpu / row["seconds"],
+                       load_average_1min=round(os.getloadavg()[0], 2))
+            rows.append(row)
+            print(f"{n} clients: {row['throughput_qps']:.1f} q/s", file=sys.stderr)
+        mem_end = memory_bytes(proc.pid)
     finally:
         proc.terminate()
         proc.wait(60)
@@ -184,21 +258,31 @@ def main(argv: list[str] | None = None) -> None:
     for r in rows:
         r["speedup_vs_1_client"] = r["throughput_qps"] / single
         r["p95_over_p50"] = r["p95_ms"] / r["p50_ms"]
-    growth = rss_end / rss_start - 1
+    growth = {k: mem_end[k] / mem_start[k] - 1 for k in ("pss", "rss")}
     print_table(rows, ["clients", "answers", "throughput_qps", "speedup_vs_1_client", "p50_ms",
-                       "p95_ms", "p99_ms", "p95_over_p50", "errors", "wrong"])
-    print(f"server RSS {rss_start / 2**20:.0f} MiB at start, {rss_end / 2**20:.0f} MiB at end "
-          f"({100 * growth:+.1f} %)")
+                       "p95_ms", "p99_ms", "p95_over_p50", "errors", "wrong",
+                       "server_cores", "client_cores", "load_average_1min"])
+    print(f"server memory over its {mem_end['processes']} processes: PSS "
+          f"{mem_loaded['pss'] / 2**20:.0f} MiB loaded, {warmup['seconds']:.0f} s warm-up, "
+          f"{mem_start['pss'] / 2**20:.0f} MiB at start, {mem_end['pss'] / 2**20:.0f} MiB at "
+          f"end ({100 * growth['pss']:+.1f} %); RSS summed {mem_start['rss'] / 2**20:.0f} -> "
+          f"{mem_end['rss'] / 2**20:.0f} MiB ({100 * growth['rss']:+.1f} %)")
     print(f"reloc query --jobs 2 over the {baseline['images']} frames: "
           f"{baseline['throughput_qps']:.1f} q/s end to end, "
           f"{baseline['throughput_without_startup_qps']:.1f} q/s without its start-up "
           f"({baseline['one_image_wall_s']:.1f} s)")
     write_json(args.out, {"benchmark": "serve", "map": map_path.name,
                           "map_frames": data.n_frames, "queries": len(frames),
-                          "workers": args.workers, "queue": args.queue,
+                          "workers": args.workers, "in_process": args.in_process,
+                          "queue": args.queue,
                           "seconds_per_level": args.seconds, "wrong_if_off_m": WRONG_M,
-                          "levels": rows, "server_rss_start_bytes": rss_start,
-                          "server_rss_end_bytes": rss_end, "server_rss_growth": growth,
+                          "warm_up": warmup, "levels": rows,
+                          "server_processes": mem_end["processes"],
+                          "server_memory_loaded_bytes": mem_loaded,
+                          "server_memory_start_bytes": mem_start,
+                          "server_memory_end_bytes": mem_end,
+                          "server_pss_growth": growth["pss"],
+                          "server_rss_growth": growth["rss"],
                           "baseline_reloc_query": baseline})
 
 
