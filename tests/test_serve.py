@@ -390,7 +390,7 @@ def test_a_killed_worker_fails_its_request_and_is_replaced(pool_server, images):
     while True:
         status, health = _health(pool_server)
         seen.append((status, health["status"], health["workers_ready"]))
-        if status == 200:
+        if status == 200 and old[0] not in health["worker_pids"]:
             break
         assert time.monotonic() < deadline, seen
         time.sleep(0.02)
