@@ -99,8 +99,11 @@ class Service:
         self.map_path = Path(map_path)
         self._lock = threading.Lock()
         self.admitted = 0  # running or waiting
-        pool = ProcessPool if config.use_processes else ThreadPool
-        self.pool = pool(load, self.map_path, config.workers, on_load_error)
+        self.pool: ProcessPool | ThreadPool
+        if config.use_processes:
+            self.pool = ProcessPool(load, self.map_path, config.workers, on_load_error)
+        else:
+            self.pool = ThreadPool(load, self.map_path, config.workers, on_load_error)
 
     # ----------------------------------------------------------------- lifecycle
 
