@@ -136,11 +136,14 @@ def _worker_main(load: Callable[[], Any], conn: Any, map_path: Path, workers: in
 
         localizer = load()
         info = describe_map(localizer.data, map_path)
+        ready: tuple = ("ready", os.getpid(), info, time.perf_counter() - t0)
     except BaseException as exc:  # noqa: BLE001 - sent to the server, which stops
-        conn.send(("failed", _picklable(exc)))
+        ready = ("failed", _picklable(exc))
+    try:
+        conn.send(ready)
+    except OSError:  # the server is gone
         return
-    conn.send(("ready", os.getpid(), info, time.perf_counter() - t0))
-    while True:
+    while ready[0] == "ready":
         try:
             query = conn.recv()
         except (EOFError, OSError):
