@@ -419,6 +419,20 @@ def test_a_killed_worker_fails_its_request_and_is_replaced(pool_server, images):
         t.join(60)
     assert [r.status_code for r in again] == [200] * 4
     assert all(_without_timings(r.json()) == _without_timings(before.json()) for r in again)
+    # an idle worker that dies is noticed without a request, and replaced; the requests
+    # meanwhile go to the live one
+    os.kill(new[1], signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    while _health(pool_server)[1]["status"] != "replacing a worker":
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    meanwhile = pool_server.post(image, name="a.png")
+    assert meanwhile.status_code == 200, meanwhile.text
+    deadline = time.monotonic() + 60
+    while not (_health(pool_server)[0] == 200 and new[1] not in _health(pool_server)[1][
+            "worker_pids"]):
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
     assert "Traceback" not in pool_server.stderr()
 
 
