@@ -126,7 +126,8 @@ def serve_cmd(map_path, host, port, workers, in_process, queue, max_body_mb, tim
     _access_log(not no_access_log)
     if not _quiet():
         click.echo(f"reloc serve: {map_path} on {'https' if certfile else 'http'}://{host}:"
-                   f"{port} (workers {workers}, queue {queue}"
+                   f"{port} (workers: {workers} "
+                   f"{'processes' if serve_config.use_processes else 'in-process'}, queue {queue}"
                    + (", token required)" if token else ")"), err=True)
     # picklable: with several workers each worker process loads the map with it
     load = functools.partial(load_localizer, map_path, config, cam)
