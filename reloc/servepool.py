@@ -8,8 +8,8 @@ and comes back as the JSON line. The GIL-bound parts of a query (numpy glue, Pyt
 then run side by side instead of contending with each other and the event loop. A
 thread per worker hands it one query at a time; a worker that dies fails the query it
 held (503) and is replaced. Spawn, not fork: forking a process whose OpenCV/OpenMP
-threads have run can deadlock. ``ThreadPool`` (N = 1): the query in a thread of the
-server process, around one ``Localizer``. Both answer ``submit`` with a
+threads have run can deadlock. ``ThreadPool`` (N = 1, ``--in-process``): the query in a
+thread of the server process, around one ``Localizer``. Both answer ``submit`` with a
 ``concurrent.futures.Future`` of the JSON line (or ``reloc.serve.HTTPError``).
 """
 
