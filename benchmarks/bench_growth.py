@@ -61,10 +61,14 @@ What is measured (each map size in fresh processes)
   filling of the ivf index over all descriptors; ``write_s`` writing and sealing the
   HDF5 file. Peak RSS of the build process. With ``--keep`` a map an earlier run
   left with the same settings is reused: the row says so and gives its build time.
-* ``load_s``: ``read_map`` (integrity check over the whole file, tables; the
-  per-feature arrays are memory maps) plus ``Localizer`` (index deserialization),
-  median of 3 loads in one process; the file was just written, so it is in the page
-  cache (a cold read from disk adds the disk's time for the file size).
+* ``load_s``: ``read_map`` (integrity check of the small parts -- tables, centroids,
+  block digests --, reading the tables; the per-feature arrays and the index lists are
+  memory maps, their 64 KiB blocks checked when a query first reads them) plus
+  ``Localizer`` (the index's coarse quantizer from its centroids), median of 3 loads in
+  one process; the file was just written, so it is in the page cache (a cold read from
+  disk adds the disk's time for what is read). ``first_query_ms``: the first query
+  after the loads, which checks the blocks it touches (the first warm-up query).
+* ``file_KiB_per_frame``: file size over mapped frames (1000 features per frame).
 * memory after load and after the queries: RSS and its anonymous part (RssAnon:
   memory the process owns; the rest is file-backed map pages, shared between
   processes and reclaimable); the peak of RssAnon while querying and while building
@@ -161,15 +165,14 @@ def lib_assemble(real, frames: dict[str, Any], offsets: np.ndarray,
 
 def lib_index_and_write(data, path: Path) -> dict[str, Any]:
     """Build the default retrieval index into ``data`` and write the map; timings."""
-    from reloc.index import DEFAULT_INDEX, build_index, use_default_threads
+    from reloc.index import DEFAULT_INDEX, build_index, store_index, use_default_threads
     from reloc.mapdb import write_map
 
     use_default_threads()
     t = time.perf_counter()
     index = build_index(DEFAULT_INDEX, data.features.descriptors)
     index_s = time.perf_counter() - t
-    data.index_blob = index.serialize()
-    data.index_kind, data.index_params = index.kind, dict(index.params)
+    store_index(data, index)
     del index
     t = time.perf_counter()
     write_map(path, data, overwrite=True)
@@ -495,10 +498,10 @@ def query_worker(args: argparse.Namespace) -> dict[str, Any]:
             loads.append(time.perf_counter() - t)
         after_load = _memory()
         images, gts = lib_queries(data)
-        for img in images[:WARMUP]:
-            lib_localize(loc, img)
+        warm = [lib_localize(loc, img) for img in images[:WARMUP]]
         answers = [lib_localize(loc, img) for img in images]
-    out = {"load_s": loads, "index": summarize(answers, gts), "after_load": after_load,
+    out = {"load_s": loads, "first_query_ms": warm[0].total_ms,
+           "index": summarize(answers, gts), "after_load": after_load,
            "after_queries": _memory(), "peak_rss": _peak_rss(), "peak_anon": anon.peak}
     del loc
     pick = np.unique(np.linspace(0, len(images) - 1, args.exact_queries).round().astype(int))
@@ -646,6 +649,8 @@ def _row(b: dict[str, Any], q: dict[str, Any], s_per_frame: float, path: Path) -
             "median_rot_deg": ix["median_rot_deg"], "load_s": median(q["load_s"]),
             "extract_s": s_per_frame * b["frames"], "index_s": b["index_s"],
             "write_s": b["write_s"], "file_MB": path.stat().st_size / 2**20,
+            "file_KiB_per_frame": path.stat().st_size / 2**10 / b["frames"],
+            "first_query_ms": q["first_query_ms"],
             "anon_after_load_MB": q["after_load"]["rss_anon"] / 2**20,
             "anon_after_queries_MB": q["after_queries"]["rss_anon"] / 2**20,
             "rss_after_queries_MB": q["after_queries"]["rss"] / 2**20,
@@ -745,7 +750,8 @@ def main(argv: list[str] | None = None) -> None:
     print()
     print_table(rows, ["frames", "built", "query_median_ms", "query_p95_ms", "localized",
                        "wrong_place", "off_5cm5deg", "median_trans_cm", "load_s",
-                       "extract_s", "index_s", "write_s", "file_MB", "anon_after_queries_MB",
+                       "extract_s", "index_s", "write_s", "file_MB", "file_KiB_per_frame",
+                       "first_query_ms", "peak_rss_build_MB", "anon_after_queries_MB",
                        "rss_after_queries_MB", "peak_anon_query_MB", "peak_anon_build_MB"])
     print()
     print_table(rows, ["frames", "exact_queries", "exact_median_ms", "index_median_ms_same",

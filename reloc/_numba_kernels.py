@@ -99,3 +99,31 @@ def normal_equations(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta):  # pra
         for b in range(a):
             H[a, b] = H[b, a]
     return H, g, n_used
+
+
+@_jit
+def ivf_scan(q, codes, rows, starts, ends, k, out_d, out_r):  # pragma: no cover - compiled
+    m = q.shape[0]
+    words = q.shape[1]
+    for i in range(m):
+        n = 0
+        for p in range(starts.shape[1]):
+            for j in range(starts[i, p], ends[i, p]):
+                d = 0
+                for w in range(words):
+                    d += int(popcount64(q[i, w] ^ codes[j, w]))
+                if n == k and d > out_d[i, k - 1]:
+                    continue
+                r = rows[j]
+                if n == k and d == out_d[i, k - 1] and r > out_r[i, k - 1]:
+                    continue
+                pos = n if n < k else k - 1
+                while pos > 0 and (out_d[i, pos - 1] > d
+                                   or (out_d[i, pos - 1] == d and out_r[i, pos - 1] > r)):
+                    out_d[i, pos] = out_d[i, pos - 1]
+                    out_r[i, pos] = out_r[i, pos - 1]
+                    pos -= 1
+                out_d[i, pos] = d
+                out_r[i, pos] = r
+                if n < k:
+                    n += 1

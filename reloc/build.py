@@ -492,12 +492,12 @@ def build_map(
         if index is None:
             from reloc.index import DEFAULT_INDEX as index
         if index != "none":
-            from reloc.index import build_index, use_default_threads
+            from reloc.index import build_index, store_index, use_default_threads
 
             use_default_threads()
             idx = build_index(index, features.descriptors)
-            data.index_blob, data.index_kind = idx.serialize(), idx.kind
-            data.index_params = idx.params
+            store_index(data, idx)
+            del idx
         t_index = time.perf_counter()
         write_map(target, data, overwrite=overwrite)
         t_end = time.perf_counter()

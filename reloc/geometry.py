@@ -39,6 +39,21 @@ def quat_xyzw_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
     ], dtype=np.float64)
 
 
+def quats_xyzw_to_matrices(quat_xyzw: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions (x, y, z, w), normalized first -> (N, 3, 3) float64 rotations
+    (the operations of ``quat_xyzw_to_matrix``, row by row)."""
+    q = np.asarray(quat_xyzw, dtype=np.float64).reshape(-1, 4)
+    q = q / np.sqrt((q * q).sum(axis=1, keepdims=True))
+    x, y, z, w = q.T
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.stack([
+        np.stack([x2 - y2 - z2 + w2, 2.0 * (xy - zw), 2.0 * (xz + yw)], axis=-1),
+        np.stack([2.0 * (xy + zw), -x2 + y2 - z2 + w2, 2.0 * (yz - xw)], axis=-1),
+        np.stack([2.0 * (xz - yw), 2.0 * (yz + xw), -x2 - y2 + z2 + w2], axis=-1),
+    ], axis=1)
+
+
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """3x3 rotation -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's method:
     the largest of w, x, y, z is computed from the diagonal, the rest from it)."""

@@ -9,10 +9,19 @@ matches them in full (``reloc.matching``).
 Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``; named in ``reloc.index_kinds``)
 --------------------------------------------------------------------------------------
 ``ivf`` (default)
-    ``faiss.IndexBinaryIVF``: the descriptors are split into ``nlist`` lists
+    An inverted-file index (``IVFIndex``): the descriptors are split into ``nlist`` lists
     around binary k-means centroids (k-majority: Hamming assignment, per-bit
     majority vote); a query scans the ``nprobe`` lists with the nearest
-    centroids exactly (full 256-bit Hamming), and only those. When ``ntop`` > 0
+    centroids exactly (full 256-bit Hamming), and only those. The centroid search is
+    faiss' (a small index); the lists are scanned by ``reloc.kernels.ivf_scan`` (numba;
+    numpy twin ``_scan_numpy``) over the stored layout -- the descriptors grouped by
+    list and the row of each -- which a map of format version 3 keeps memory-mapped
+    (its only copy of the descriptors), so loading reads the centroids only. Each
+    query keeps its k nearest by (distance, row); faiss' ``IndexBinaryIVF`` (which
+    maps of format version 2 stored, and which still loads from their blob) probes
+    the same lists and finds the same distances, ties at the k-th distance aside.
+    Building trains on the sample below, then assigns the descriptors to their lists
+    a chunk at a time (4 bytes of list number per descriptor in memory). When ``ntop`` > 0
     the nearest centroids are found through a second, small IVF (``ntop`` lists
     of centroids, ``nprobe_top`` of them scanned): a two-level coarse quantizer
     that keeps the centroid search cheap when ``nlist`` is large. Both levels
@@ -31,9 +40,10 @@ Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``; named in ``reloc.index_ki
     row). An int ``per_frame`` indexes only that many strongest keypoints (by
     response) of each frame and needs the ``feature_offsets=`` and
     ``response=`` arrays (``rows=`` gives any explicit subset); the index stores
-    the original feature rows as its ids and returns those. Memory: 40 bytes
-    per indexed descriptor (32 code + 8 id) plus the centroids; faiss' growing
-    lists need ~1.35x that while building.
+    the original feature rows as its ids and returns those. Storage: in a map of
+    format version 3, 8 bytes per descriptor (its row, and where it is stored) beside
+    the descriptors themselves, plus the centroids; faiss' blob (version 2) took 40
+    (32 code + 8 id) on top of the map's own copy.
 ``flat`` (stored as ``exact`` by earlier versions, which still loads)
     Exhaustive exact k-NN (``faiss.knn_hamming``, the search of
     ``faiss.IndexBinaryFlat``), run on the map's descriptor array in place,
@@ -320,13 +330,17 @@ class DescriptorIndex:
         m = len(q)
         if m == 0 or self.ntotal == 0:
             return (np.full((m, k), MISSING_DISTANCE, np.int32), np.full((m, k), -1, np.int64))
-        dist, rows = self._index.search(q, k)
+        dist, rows = self._search(q, k)
         dist = np.asarray(dist, np.int32)
         rows = np.asarray(rows, np.int64)
         missing = rows < 0
         if missing.any():
             dist[missing] = MISSING_DISTANCE
         return dist, rows
+
+    def _search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The search of M >= 1 checked queries, k >= 1, in a non-empty index."""
+        return self._index.search(q, k)
 
     def serialize(self) -> np.ndarray:
         """The index as a 1-D uint8 blob for ``load_index``."""
@@ -380,8 +394,9 @@ class FlatIndex(DescriptorIndex):
         return np.zeros(0, np.uint8)
 
 
-class IVFIndex(DescriptorIndex):
-    """Inverted lists around binary k-means centroids (``faiss.IndexBinaryIVF``)."""
+class _FaissIVF(DescriptorIndex):
+    """An ivf index read back from a faiss blob (maps of format version 1 and 2):
+    ``faiss.IndexBinaryIVF`` searching its own inverted lists."""
 
     kind = "ivf"
 
@@ -421,12 +436,179 @@ class IVFIndex(DescriptorIndex):
         centroids = (int(p["nlist"]) + int(p.get("ntop") or 0)) * (DESCRIPTOR_BYTES + 8)
         return self.ntotal * (DESCRIPTOR_BYTES + 8) + centroids
 
+
+def _quantizer(fine: np.ndarray, top: np.ndarray | None, fine_top: np.ndarray | None,
+               nprobe_top: int) -> tuple[Any, tuple]:
+    """The coarse quantizer over ``fine`` (nlist, 32) centroids: flat, or, with ``top``
+    (ntop, 32) and ``fine_top`` (nlist,) (the top list of every fine centroid), a small
+    IVF of the fine centroids. Returns it and the faiss objects to keep alive."""
+    fine = np.ascontiguousarray(fine, np.uint8)
+    if top is None or len(top) == 0:
+        q = _flat(fine)
+        return q, (q,)
+    top_q = _flat(np.ascontiguousarray(top, np.uint8))
+    quantizer = faiss.IndexBinaryIVF(top_q, DESCRIPTOR_BITS, len(top))
+    quantizer.is_trained = True
+    fine_top = np.ascontiguousarray(fine_top, np.int64)
+    quantizer.add_core(len(fine), faiss.swig_ptr(fine), None, faiss.swig_ptr(fine_top))
+    quantizer.nprobe = int(nprobe_top)
+    return quantizer, (top_q, quantizer)
+
+
+_POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], np.int64)
+
+
+def _scan_numpy(q: np.ndarray, codes: np.ndarray, rows: np.ndarray, starts: np.ndarray,
+                ends: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """numpy twin of ``reloc.kernels.ivf_scan`` (same arguments as bytes: q (M, 32),
+    codes (N, 32) uint8): per query the k scanned codes nearest by (distance, row)."""
+    m = len(q)
+    out_d = np.full((m, k), MISSING_DISTANCE, np.int32)
+    out_r = np.full((m, k), -1, np.int64)
+    for i in range(m):
+        pos = np.concatenate([np.arange(a, b) for a, b in zip(starts[i], ends[i], strict=True)])
+        if len(pos) == 0:
+            continue
+        d = _POPCOUNT8[np.bitwise_xor(codes[pos], q[i])].sum(axis=1)
+        key = np.sort((d << 40) | np.asarray(rows[pos], np.int64))[:k]
+        out_d[i, :len(key)] = key >> 40
+        out_r[i, :len(key)] = key & ((1 << 40) - 1)
+    return out_d, out_r
+
+
+def _raw(a: Any) -> np.ndarray:
+    """The array behind a map's checked array (``reloc.mapdb``), or ``a`` itself."""
+    return getattr(a, "unchecked", a)
+
+
+class IVFIndex(DescriptorIndex):
+    """Inverted lists around binary k-means centroids, scanned by reloc's own kernel.
+
+    The index is its coarse quantizer (a small faiss index over the centroids) and its
+    layout: ``list_offsets`` (nlist+1,) int64, and in list order the ``codes`` (N, 32)
+    uint8 and their feature ``code_rows`` (N,) int (ascending within a list). A map of
+    format version 3 stores the layout as datasets, the codes as its only copy of the
+    descriptors, and the arrays stay memory-mapped: loading reads the centroids only.
+    The lists a search probes are checked (``check_ranges`` of a map's checked arrays)
+    before they are scanned. The scan keeps the k nearest by (distance, row); faiss'
+    ``IndexBinaryIVF`` finds the same lists and distances (it may break ties at the
+    k-th distance otherwise; tested).
+    """
+
+    kind = "ivf"
+
+    def __init__(self, quantizer: Any, keep: tuple, params: dict[str, Any],
+                 list_offsets: np.ndarray, code_rows: Any, codes: Any = None,
+                 descriptors: np.ndarray | None = None):
+        super().__init__(quantizer, params, keep)
+        self._offsets = np.ascontiguousarray(list_offsets, np.int64)
+        self._rows = code_rows
+        self._codes = codes
+        self._descriptors = descriptors  # to gather the codes from (a fresh build)
+        self._nprobe = int(params.get("nprobe") or _IVF_DEFAULTS["nprobe"])
+
+    @property
+    def ntotal(self) -> int:
+        return int(self._offsets[-1])
+
+    @property
+    def nprobe(self) -> int:
+        return self._nprobe
+
+    @nprobe.setter
+    def nprobe(self, value: int) -> None:
+        value = int(value)
+        if value < 1:
+            raise ValueError("nprobe must be >= 1")
+        self._nprobe = value
+
+    @property
+    def nprobe_top(self) -> int:
+        return int(self._index.nprobe) if self.params.get("ntop") else 0
+
+    @nprobe_top.setter
+    def nprobe_top(self, value: int) -> None:
+        value = int(value)
+        if value < 1:
+            raise ValueError("nprobe_top must be >= 1")
+        if self.params.get("ntop"):
+            self._index.nprobe = value
+
+    @property
+    def nbytes(self) -> int:
+        p = self.params
+        centroids = (int(p["nlist"]) + int(p.get("ntop") or 0)) * (DESCRIPTOR_BYTES + 8)
+        return self.ntotal * (DESCRIPTOR_BYTES + 4) + 8 * len(self._offsets) + centroids
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The layout to store: ``centroids`` (nlist, 32) uint8, ``top_centroids``
+        (ntop, 32) uint8 and ``top_assign`` (nlist,) int64 (empty without a top level),
+        ``list_offsets`` (nlist+1,) int64, ``code_rows`` (N,) int64: the feature row of
+        each code in list order (the codes are the map's descriptors of those rows)."""
+        return {**self._centroids, "list_offsets": self._offsets,
+                "code_rows": np.asarray(_raw(self._rows), np.int64)}
+
+    def _layout(self) -> tuple[Any, Any]:
+        if self._codes is None:  # a fresh build: gather the codes once, in list order
+            rows = np.asarray(self._rows, np.int64)
+            codes = np.empty((len(rows), DESCRIPTOR_BYTES), np.uint8)
+            for lo in range(0, len(rows), _ADD_CHUNK):
+                codes[lo:lo + _ADD_CHUNK] = self._descriptors[rows[lo:lo + _ADD_CHUNK]]
+            self._codes, self._descriptors = codes, None
+        return self._codes, self._rows
+
+    def _search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        m = len(q)
+        nlist = len(self._offsets) - 1
+        with _single_thread_if(m * nlist < 50_000_000):
+            _, lists = self._index.search(q, min(self.nprobe, nlist))
+        lists = np.asarray(lists, np.int64)
+        valid = lists >= 0
+        li = np.where(valid, lists, 0)
+        starts = np.where(valid, self._offsets[li], 0)
+        ends = np.where(valid, self._offsets[li + 1], 0)
+        codes, rows = self._layout()
+        for a in (codes, rows):
+            check = getattr(a, "check_ranges", None)
+            if check is not None:
+                check(starts, ends)
+        codes, rows = _raw(codes), _raw(rows)
+        from reloc import kernels
+
+        if kernels.enabled():
+            return kernels.ivf_scan(q.view(np.uint64), codes.view(np.uint64), rows, starts,
+                                    ends, k)
+        return _scan_numpy(q, codes, rows, starts, ends, k)
+
+    def serialize(self) -> np.ndarray:
+        """The index as a faiss ``IndexBinaryIVF`` blob (as maps of format version 2
+        stored it; ``load_index`` reads it back)."""
+        c = self._centroids
+        quantizer, keep = _quantizer(c["centroids"], c["top_centroids"], c["top_assign"],
+                                     self.nprobe_top or 1)
+        ivf = faiss.IndexBinaryIVF(quantizer, DESCRIPTOR_BITS, len(self._offsets) - 1)
+        ivf.is_trained = True
+        ivf.nprobe = self.nprobe
+        codes, rows = self._layout()
+        codes = np.ascontiguousarray(_raw(codes))
+        ids = np.ascontiguousarray(_raw(rows), np.int64)
+        assign = np.repeat(np.arange(len(self._offsets) - 1, dtype=np.int64),
+                           np.diff(self._offsets))
+        if len(ids):
+            ivf.add_core(len(ids), faiss.swig_ptr(codes), faiss.swig_ptr(ids),
+                         faiss.swig_ptr(assign))
+        blob = np.asarray(faiss.serialize_index_binary(ivf), np.uint8)
+        del keep
+        return blob
+
     @classmethod
     def build(cls, descriptors: np.ndarray, rows: np.ndarray | None,
               params: dict[str, Any]) -> IVFIndex:
+        """Train on a sample of ``points_per_centroid`` x nlist descriptors, then assign
+        the descriptors to lists ``_ADD_CHUNK`` at a time (only the chunk and the list
+        numbers, 4 bytes each, are in memory)."""
         n_rows = len(descriptors)
-        x = descriptors if rows is None else np.ascontiguousarray(descriptors[rows])
-        n = len(x)
+        n = n_rows if rows is None else len(rows)
         seed = int(params["seed"])
         nlist = int(params["nlist"] or auto_nlist(n))
         nlist = max(1, min(nlist, max(1, n)))
@@ -442,41 +624,76 @@ class IVFIndex(DescriptorIndex):
         if min(nprobe, nprobe_top, nprobe_add, ppc, niter) < 1:
             raise ValueError("nprobe, nprobe_top, nprobe_add, points_per_centroid and niter "
                              "must be >= 1")
+
+        def take(sel: np.ndarray | slice) -> np.ndarray:
+            return np.ascontiguousarray(descriptors[sel if rows is None else rows[sel]])
+
         rng = np.random.default_rng(seed)
         n_train = min(n, ppc * nlist)
-        sample = x if n_train == n else x[np.sort(rng.choice(n, n_train, replace=False))]
-        keep: tuple = ()
+        sample = take(slice(0, n) if n_train == n
+                      else np.sort(rng.choice(n, n_train, replace=False)))
         if ntop:
             top, fine = _hier_kmeans(sample, ntop, nlist, niter, seed)
-            top_q = _flat(top)
-            _, fine_top = top_q.search(fine, 1)
-            fine_top = np.ascontiguousarray(fine_top[:, 0])
-            quantizer = faiss.IndexBinaryIVF(top_q, DESCRIPTOR_BITS, ntop)
-            quantizer.is_trained = True
-            quantizer.add_core(nlist, faiss.swig_ptr(fine), None, faiss.swig_ptr(fine_top))
-            quantizer.nprobe = nprobe_add  # assignment while adding; nprobe_top after
-            keep = (top_q, quantizer)
+            _, fine_top = _flat(top).search(fine, 1)
+            fine_top = np.ascontiguousarray(fine_top[:, 0], np.int64)
         else:
             fine = binary_kmeans(sample, nlist, niter, seed)
-            quantizer = top_q = _flat(fine)
-            keep = (quantizer,)
-        ivf = faiss.IndexBinaryIVF(quantizer, DESCRIPTOR_BITS, nlist)
-        ivf.is_trained = True
-        ivf.nprobe = nprobe
-        ids = None if rows is None else np.asarray(rows, np.int64)
+            top, fine_top = np.zeros((0, DESCRIPTOR_BYTES), np.uint8), np.zeros(0, np.int64)
+        del sample
+        quantizer, keep = _quantizer(fine, top, fine_top, nprobe_add)  # assignment: nprobe_add
+        assign = np.empty(n, np.int32)
         for lo in range(0, n, _ADD_CHUNK):
-            chunk = x[lo:lo + _ADD_CHUNK]
-            if ids is None:
-                ivf.add(chunk)
-            else:
-                ivf.add_with_ids(chunk, np.ascontiguousarray(ids[lo:lo + _ADD_CHUNK]))
+            _, a = quantizer.search(take(slice(lo, min(n, lo + _ADD_CHUNK))), 1)
+            assign[lo:lo + _ADD_CHUNK] = a[:, 0]
         if ntop:
             quantizer.nprobe = nprobe_top
+        counts = np.bincount(assign[assign >= 0], minlength=nlist).astype(np.int64)
+        order = np.argsort(assign, kind="stable")
+        order = order[n - int(counts.sum()):]  # (faiss skips a descriptor without a list)
+        code_rows = order if rows is None else np.asarray(rows, np.int64)[order]
+        del assign, order
         out = {**params, "nlist": nlist, "ntop": ntop, "nprobe": nprobe,
                "nprobe_top": nprobe_top, "nprobe_add": nprobe_add,
                "points_per_centroid": ppc, "niter": niter,
-               "seed": seed, "n_rows": n_rows, "ntotal": n}
-        return cls(ivf, out, keep)
+               "seed": seed, "n_rows": n_rows, "ntotal": int(counts.sum())}
+        index = cls(quantizer, keep, out, np.concatenate([[0], np.cumsum(counts)]),
+                    code_rows, descriptors=descriptors)
+        index._centroids = {"centroids": fine, "top_centroids": top, "top_assign": fine_top}
+        return index
+
+    @classmethod
+    def from_arrays(cls, params: dict[str, Any], arrays: dict[str, Any]) -> IVFIndex:
+        """The index of a map of format version 3: ``arrays`` as ``arrays()`` gives them,
+        with ``codes`` (N, 32) uint8 (the map's) in place of gathering them."""
+        try:
+            fine = np.asarray(arrays["centroids"], np.uint8)
+            top = np.asarray(arrays["top_centroids"], np.uint8)
+            fine_top = np.asarray(arrays["top_assign"], np.int64)
+            offsets = np.asarray(arrays["list_offsets"], np.int64)
+            codes, code_rows = arrays["codes"], arrays["code_rows"]
+        except KeyError as exc:
+            raise _damaged(f"no {exc.args[0]} array") from None
+        nlist = len(fine)
+        if (fine.ndim != 2 or fine.shape[1] != DESCRIPTOR_BYTES or nlist < 1
+                or offsets.shape != (nlist + 1,) or offsets[0] != 0
+                or np.any(np.diff(offsets) < 0)):
+            raise _damaged(f"{nlist} centroids do not fit {len(offsets)} list offsets")
+        if top.ndim != 2 or (len(top) and (top.shape[1] != DESCRIPTOR_BYTES
+                                           or fine_top.shape != (nlist,)
+                                           or fine_top.min() < 0
+                                           or fine_top.max() >= len(top))):
+            raise _damaged("the top-level quantizer does not fit the centroids")
+        n = int(offsets[-1])
+        if tuple(codes.shape) != (n, DESCRIPTOR_BYTES) or tuple(code_rows.shape) != (n,):
+            raise _damaged(f"{n} indexed descriptors, {codes.shape[0]} codes and "
+                           f"{code_rows.shape[0]} rows stored")
+        p = {**_IVF_DEFAULTS, **params, "nlist": nlist, "ntop": len(top), "ntotal": n}
+        quantizer, keep = _quantizer(fine, top, fine_top,
+                                     int(p.get("nprobe_top") or _IVF_DEFAULTS["nprobe_top"]))
+        index = cls(quantizer, keep, p, offsets, code_rows, codes=codes)
+        index._centroids = {"centroids": fine, "top_centroids": top, "top_assign": fine_top}
+        return index
+
 
 
 def build_index(kind: str, descriptors: np.ndarray, *, rows: np.ndarray | None = None,
@@ -518,6 +735,24 @@ def build_index(kind: str, descriptors: np.ndarray, *, rows: np.ndarray | None =
     return IVFIndex.build(desc, rows, p)
 
 
+def store_index(data: Any, index: DescriptorIndex) -> None:
+    """Put ``index`` into a ``reloc.mapdb.MapData`` to be written: an ivf index as its
+    layout (``index_arrays``), any other as its blob."""
+    data.index_kind, data.index_params = index.kind, dict(index.params)
+    if isinstance(index, IVFIndex):
+        data.index_arrays, data.index_blob = index.arrays(), None
+    else:
+        data.index_arrays, data.index_blob = None, index.serialize()
+
+
+def load_map_index(data: Any) -> DescriptorIndex | None:
+    """The stored index of a ``reloc.mapdb.MapData`` (None when it has none)."""
+    if not data.index_kind or (data.index_blob is None and data.index_arrays is None):
+        return None
+    return load_index(data.index_kind, data.index_blob, data.index_params,
+                      descriptors=data.features.descriptors, arrays=data.index_arrays)
+
+
 def _damaged(detail: str) -> MapError:
     return MapError(f"retrieval index in the map is damaged ({detail})",
                     hint="rebuild the map with reloc build-map, or query with exact retrieval")
@@ -537,9 +772,27 @@ def _read_blob(arr: np.ndarray) -> Any:
     return faiss.read_index_binary(faiss.PyCallbackIOReader(read))
 
 
+def _check_fits(ntotal: int, params: dict[str, Any], descriptors: Any) -> None:
+    """Raise MapError unless an index of ``ntotal`` descriptors fits the map's
+    ``descriptors`` (only their number is used) and its ``params``."""
+    if "ntotal" in params and int(params["ntotal"]) != ntotal:
+        raise _damaged(f"{ntotal} descriptors indexed, params say {params['ntotal']}")
+    if descriptors is not None:
+        n = len(descriptors)
+        n_rows = int(params.get("n_rows", n))
+        full = params.get("per_frame") is None and "subset" not in params
+        if n_rows != n or (full and ntotal != n) or ntotal > n:
+            raise MapError(f"retrieval index does not match the map ({ntotal} indexed "
+                           f"descriptors, {n} in the map)",
+                           hint="rebuild the map with reloc build-map")
+
+
 def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any] | None,
-               descriptors: np.ndarray | None = None) -> DescriptorIndex:
-    """An index back from ``serialize()`` output and its ``params``.
+               descriptors: np.ndarray | None = None,
+               arrays: dict[str, Any] | None = None) -> DescriptorIndex:
+    """An index back from ``serialize()`` output (a faiss blob) and its ``params``, or,
+    for ``ivf`` with ``arrays`` (a map of format version 3), from its stored layout
+    (``IVFIndex.from_arrays``; the blob is ignored).
 
     ``flat`` (or its old name ``exact``) is rebuilt from ``descriptors`` (the map's;
     the blob is ignored).
@@ -549,12 +802,14 @@ def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any
     """
     kind = _check_kind(kind)
     params = dict(params or {})
-    if descriptors is not None:
-        descriptors = _as_descriptors(descriptors, "descriptors")
     if kind == "flat":
         if descriptors is None:
             raise ValueError("a flat index is rebuilt from the map's descriptors; pass them")
-        return FlatIndex.build(descriptors)
+        return FlatIndex.build(_as_descriptors(descriptors, "descriptors"))
+    if arrays is not None:
+        index = IVFIndex.from_arrays(params, arrays)
+        _check_fits(index.ntotal, params, descriptors)
+        return index
     try:
         arr = np.frombuffer(blob, np.uint8) if isinstance(blob, bytes | bytearray) else \
             np.ascontiguousarray(np.asarray([] if blob is None else blob, np.uint8).ravel())
@@ -571,23 +826,14 @@ def load_index(kind: str, blob: np.ndarray | bytes | None, params: dict[str, Any
     if not isinstance(idx, faiss.IndexBinaryIVF) or idx.d != DESCRIPTOR_BITS:
         raise _damaged(f"holds a {type(idx).__name__} of {idx.d} bits, expected an "
                        f"IndexBinaryIVF of {DESCRIPTOR_BITS} bits")
-    if "ntotal" in params and int(params["ntotal"]) != idx.ntotal:
-        raise _damaged(f"{idx.ntotal} descriptors indexed, params say {params['ntotal']}")
-    if descriptors is not None:
-        n_rows = int(params.get("n_rows", len(descriptors)))
-        full = params.get("per_frame") is None and "subset" not in params
-        if n_rows != len(descriptors) or (full and idx.ntotal != len(descriptors)) or \
-                idx.ntotal > len(descriptors):
-            raise MapError(f"retrieval index does not match the map ({idx.ntotal} indexed "
-                           f"descriptors, {len(descriptors)} in the map)",
-                           hint="rebuild the map with reloc build-map")
+    _check_fits(int(idx.ntotal), params, descriptors)
     inner = faiss.downcast_IndexBinary(idx.quantizer)
     ntop = int(inner.nlist) if isinstance(inner, faiss.IndexBinaryIVF) else 0
     flat = faiss.downcast_IndexBinary(inner.quantizer) if ntop else inner
     if isinstance(flat, faiss.IndexBinaryFlat):  # not serialized: set it again
         flat.query_batch_size = _QUERY_BATCH
-    out = IVFIndex(idx, {**_IVF_DEFAULTS, **params, "nlist": int(idx.nlist), "ntop": ntop,
-                         "ntotal": int(idx.ntotal)})
+    out = _FaissIVF(idx, {**_IVF_DEFAULTS, **params, "nlist": int(idx.nlist), "ntop": ntop,
+                          "ntotal": int(idx.ntotal)})
     out.nprobe = int(out.params.get("nprobe") or _IVF_DEFAULTS["nprobe"])
     if ntop:
         out.nprobe_top = int(out.params.get("nprobe_top") or _IVF_DEFAULTS["nprobe_top"])

@@ -1,4 +1,5 @@
-"""Compiled inner loops of the verification, when numba is installed (``reloc[fast]``).
+"""Compiled inner loops of the verification and the retrieval scan, when numba is
+installed (``reloc[fast]``).
 
 Each kernel has a numpy twin in the module that uses it and gives the same answers
 (tested against it): the search by projection exactly, the normal equations of the
@@ -63,3 +64,17 @@ def normal_equations(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.nd
         X, uv, sig, w_pt, use, R_cam_world, t_cam_world, float(K[0, 0]), float(K[1, 1]),
         float(K[0, 2]), float(K[1, 2]), float(delta))
     return H, g, int(n)
+
+
+def ivf_scan(q: np.ndarray, codes: np.ndarray, rows: np.ndarray, starts: np.ndarray,
+             ends: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest codes of each query among codes[starts[i, p]:ends[i, p]] over p, by
+    Hamming distance, ties by the lower row: q (M, W) and codes (N, W) uint64 words,
+    rows (N,) the feature row of each code, starts / ends (M, P) int64. Returns
+    (distances (M, k) int32, rows (M, k) int64), sorted by (distance, row); -1 rows
+    (distance 257) where fewer than k were scanned. Twin: ``reloc.index._scan_numpy``."""
+    m = len(q)
+    out_d = np.full((m, k), 257, np.int32)
+    out_r = np.full((m, k), -1, np.int64)
+    _compiled().ivf_scan(q, codes, rows, starts, ends, int(k), out_d, out_r)
+    return out_d, out_r

@@ -612,7 +612,8 @@ def load_localizer(map_path: str | Path, config: LocalizeConfig | None = None,
 
     config = config or LocalizeConfig()
     data = read_map(map_path, load_index=config.retrieval == "index")
-    if config.retrieval == "index" and data.index_blob is not None:
+    if config.retrieval == "index" and (data.index_blob is not None
+                                        or data.index_arrays is not None):
         from reloc.errors import MapError
         from reloc.index_kinds import INDEX_KINDS, canonical_index_kind
 

@@ -1,6 +1,6 @@
 """The HDF5 map file: the only module that imports h5py.
 
-Layout (``FORMAT_VERSION`` 2; version 1 lacks the recordings and reads as one)
+Layout (``FORMAT_VERSION`` 3; versions 1 and 2 still read, 2 still written on request)
 -----------------------------
 Root attributes
     format_version (int), reloc_version (str), created_utc (str, ISO 8601),
@@ -23,29 +23,53 @@ Root attributes
 ``/heldout`` the H frames left out of the map (the queries of ``reloc evaluate``)
     index, timestamp_s, rgb, depth ('' when none), t_world_cam (NaN rows when no
     ground truth), recording, same dtypes as /frames
-``/features`` N = offsets[-1] rows, contiguous over all mapped frames
-    keypoints (N, 6) float32    x y size angle octave response (raw pixels)
+``/features`` N = offsets[-1] feature rows, contiguous over all mapped frames
+    keypoints_xy (N, 2) float32   raw pixel x y
+    angle_deg (N,) float32, octave (N,) uint8, response (N,) float32
+    size_by_octave (L,) float32   the keypoint size of each octave (ORB's patch size
+                                  times the scale); or, when sizes or octaves do not
+                                  fit that, keypoints (N, 6) float32 instead of these five
     keypoints_undist (N, 2) float32  undistorted pixel coordinates
-    descriptors (N, 32) uint8   ORB (rBRIEF) descriptors
-    depth_m (N,) float32        depth at the raw keypoint pixel, NaN where invalid
-    points_cam (N, 3) float32   back-projected point in the camera frame, NaN rows where no depth
-    points_world (N, 3) float32 the same point in the world frame
-``/index`` (optional) a serialised retrieval index: dataset ``blob`` (uint8)
-    with attributes ``kind`` and ``params`` (JSON).
+    points_world (N, 3) float32   back-projected keypoint in the world frame, NaN rows
+                                  where the keypoint has no depth
+    descriptors (N, 32) uint8     ORB (rBRIEF), the map's only copy, in storage order:
+                                  grouped by the index's inverted lists when the map has
+                                  an ivf index, else in row order
+    descriptor_row (N,) int32     (ivf) the feature row of each stored descriptor
+    descriptor_slot (N,) int32    (ivf) where the descriptor of each row is stored
+    (int64 instead of int32 from 2^31 rows.) Not stored, derived on read (``Features``
+    has them as before): depth_m (N,) and points_cam (N, 3) float32 -- the world point
+    in the frame's camera (z is the depth) -- and keypoints (N, 6) float32
+    ``x y size angle octave response``.
+``/integrity/<name>`` (blocks, 32) uint8: SHA-256 of every 64 KiB block of the bulk
+    dataset /features/<name> (attribute ``block_bytes`` of /integrity).
+``/index`` (optional) attributes ``kind`` and ``params`` (JSON); for ivf the layout
+    (``reloc.index.IVFIndex``): centroids (nlist, 32) uint8, top_centroids (ntop, 32)
+    uint8 and top_assign (nlist,) int64 (the two-level quantizer; empty for a flat
+    one), list_offsets (nlist+1,) int64 -- list l holds stored descriptors
+    list_offsets[l]:list_offsets[l+1]. Other kinds: dataset ``blob`` (uint8).
+Version 2 stored keypoints (N, 6), descriptors in row order, depth_m, points_cam and
+the ivf index as a faiss blob (a second copy of the descriptors with int64 ids);
+version 1 lacks the recordings and reads as one.
 
 Files are written atomically: into ``.<name>.partial-<pid>`` in the target's
 folder, flushed, then renamed over the target. Readers open read-only without
 HDF5 file locking, so any number of queries can share one map.
 
-Integrity seal: the file starts with a 512-byte HDF5 *user block* (HDF5 and
-h5py skip it) holding ``RELOC-MAP 1``, a checksum and the size of the rest of
-the file. ``read_map`` checks both before HDF5 sees the file, so a truncated or
-damaged map is reported as such -- HDF5 itself can loop forever on some damaged
-files. Maps without the seal (HDF5 signature at byte 0) are read unchecked. The
-checksum is ``sha256-blocks-64MiB``: the SHA-256 of the concatenated SHA-256
-digests of consecutive 64 MiB blocks, computed by one thread per core (SHA-256
-runs at ~1.2 GB/s per core here, so a 12 GB map checks in ~5 s instead of ~11 s).
-Maps sealed with a plain ``sha256`` of the whole rest are still checked so.
+Integrity seal: the file starts with an HDF5 *user block* (HDF5 and h5py skip it);
+``read_map`` checks it before HDF5 sees the file, so a truncated or damaged map is
+reported as such -- HDF5 itself can loop forever on some damaged files. Version 3
+(4096 bytes, ``RELOC-MAP 2``): ``sha256-outside-bulk``, the SHA-256 of the file
+without the bulk datasets of /features (their extents are listed in the seal), the
+size of the rest of the file. Opening checks that (the small parts: attributes,
+tables, index centroids, the block digests) and, for maps whose bulk datasets are
+below ``EAGER_CHECK_BYTES``, every block; otherwise each block is checked the first
+time a read touches it (``reloc.maparrays.CheckedArray``: a damaged block is a
+``MapError`` naming the file and the dataset, never a value). Versions 1-2 (512
+bytes, ``RELOC-MAP 1``): ``sha256-blocks-64MiB``, the SHA-256 of the concatenated
+SHA-256 digests of consecutive 64 MiB blocks of the whole rest (one thread per
+core), or a plain ``sha256`` of it; both still verified. Maps without a seal (HDF5
+signature at byte 0) are read unchecked.
 """
 
 from __future__ import annotations
@@ -58,6 +82,7 @@ import logging
 import os
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,12 +94,15 @@ from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import CameraError, MapError
 from reloc.features import OrbConfig
+from reloc.maparrays import BlockHasher, CheckedArray, DerivedArray
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 2
-SUPPORTED_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+SUPPORTED_VERSIONS = (1, 2, 3)
+WRITABLE_VERSIONS = (2, 3)
 _STR = h5py.string_dtype(encoding="utf-8")
+DESCRIPTOR_BYTES = 32
 
 
 @dataclass
@@ -129,7 +157,9 @@ class Recording:
 
 @dataclass
 class Features:
-    """Contiguous per-keypoint arrays of all mapped frames."""
+    """Contiguous per-keypoint arrays of all mapped frames (see the module docstring);
+    from a map of format version 3 they are ``reloc.maparrays`` checked and derived
+    arrays, indexed like numpy arrays (``np.asarray`` gives the whole array)."""
 
     keypoints: np.ndarray
     keypoints_undist: np.ndarray
@@ -140,6 +170,12 @@ class Features:
 
     def __len__(self) -> int:
         return len(self.descriptors)
+
+    def count_with_depth(self) -> int:
+        """Rows with a 3D point (a finite depth), counted a chunk at a time."""
+        pw = self.points_world
+        return sum(int(np.isfinite(np.asarray(pw[lo:lo + _WRITE_ROWS])[:, 2]).sum())
+                   for lo in range(0, len(pw), _WRITE_ROWS))
 
     @classmethod
     def concatenate(cls, parts: list[Features]) -> Features:
@@ -180,6 +216,10 @@ class MapData:
     holdout_offset: int = 0
     build: dict[str, Any] = field(default_factory=dict)
     index_blob: np.ndarray | None = None
+    # the index as arrays (format version 3, ``reloc.index.IVFIndex.arrays``): written
+    # from centroids, top_centroids, top_assign, list_offsets and code_rows; read with
+    # codes (the stored descriptors) and code_rows as checked arrays of the file
+    index_arrays: dict[str, Any] | None = None
     index_kind: str = ""
     index_params: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
@@ -302,7 +342,8 @@ def _looks_like_hdf5(path: Path) -> bool:
             head = fh.read(len(SEAL_MAGIC))
     except OSError:
         return False
-    return head == b"" or head.startswith(HDF5_SIGNATURE) or head == SEAL_MAGIC
+    return (head == b"" or head.startswith(HDF5_SIGNATURE) or head == SEAL_MAGIC
+            or head == SEAL_MAGIC_V3)
 
 
 def _sha256_from(fh, offset: int) -> tuple[str, int]:
@@ -368,7 +409,15 @@ def _check_seal(path: Path) -> None:
             head = fh.read(USERBLOCK_SIZE)
             if head.startswith(HDF5_SIGNATURE):
                 return  # written before the seal existed: nothing to check
+            if head.startswith(SEAL_MAGIC_V3):
+                fh.seek(0)
+                _check_seal_v3(path, fh, fh.read(USERBLOCK_SIZE_V3))
+                return
             if not head.startswith(SEAL_MAGIC):
+                fh.seek(USERBLOCK_SIZE_V3)
+                if fh.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+                    raise MapError("damaged map header", where=path,
+                                   hint="the file is damaged; rebuild it with reloc build-map")
                 fh.seek(USERBLOCK_SIZE)
                 if fh.read(len(HDF5_SIGNATURE)) != HDF5_SIGNATURE:
                     return  # not a map of ours at all; HDF5 will say so
@@ -389,6 +438,92 @@ def _check_seal(path: Path) -> None:
     if digest != m.group(2).decode():
         raise MapError("map file is damaged (checksum mismatch)", where=path,
                        hint="rebuild it with reloc build-map")
+
+
+SEAL_MAGIC_V3 = b"RELOC-MAP 2\n"
+USERBLOCK_SIZE_V3 = 4096
+_SEAL_LINE_V3 = re.compile(
+    rb"^RELOC-MAP 2\nsha256-outside-bulk ([0-9a-f]{64})\nsize (\d{1,20})\n"
+    rb"(bulk(?: \d{1,20}\+\d{1,20})*\n)\x00*$")
+CHECK_BLOCK_BYTES = 64 << 10  # per-block digests of the bulk datasets (format version 3)
+# a map whose bulk datasets are smaller than this has them checked whole when opened
+EAGER_CHECK_BYTES = 32 << 20
+
+
+def _outside_digest(fd: int, start: int, end: int, extents: list[tuple[int, int]],
+                    bulk_line: bytes) -> str:
+    """SHA-256 of ``bulk_line`` and the bytes [start, end) of the file outside ``extents``
+    ((offset, length), sorted, disjoint)."""
+    digest = hashlib.sha256(bulk_line)
+    pos = start
+    for off, length in [*extents, (end, 0)]:
+        while pos < off:
+            chunk = os.pread(fd, min(8 << 20, off - pos), pos)
+            if not chunk:
+                return digest.hexdigest()
+            digest.update(chunk)
+            pos += len(chunk)
+        pos = max(pos, off + length)
+    return digest.hexdigest()
+
+
+def _bulk_extents(path: Path) -> list[tuple[int, int]]:
+    """(file offset, bytes) of the contiguous datasets in /features, sorted."""
+    out = []
+    with h5py.File(path, "r", locking=False) as h5:
+        for name in h5.get("features", {}):
+            obj = h5[f"features/{name}"]
+            if isinstance(obj, h5py.Dataset) and obj.chunks is None and obj.nbytes > 0:
+                offset = obj.id.get_offset()
+                if offset is not None:
+                    out.append((int(offset), int(obj.nbytes)))
+    return sorted(out)
+
+
+def _seal_v3(path: Path) -> None:
+    """The seal of format version 3: SHA-256 of everything but the bulk datasets (which
+    carry per-block digests in /integrity), so opening checks only the small parts."""
+    extents = _bulk_extents(path)
+    bulk_line = ("bulk" + "".join(f" {o}+{n}" for o, n in extents) + "\n").encode()
+    with open(path, "r+b") as fh:
+        end = os.fstat(fh.fileno()).st_size
+        digest = _outside_digest(fh.fileno(), USERBLOCK_SIZE_V3, end, extents, bulk_line)
+        header = (SEAL_MAGIC_V3 + f"sha256-outside-bulk {digest}\nsize "
+                  f"{end - USERBLOCK_SIZE_V3}\n".encode() + bulk_line)
+        if len(header) > USERBLOCK_SIZE_V3:
+            raise MapError("too many datasets for the integrity seal", where=path)
+        fh.seek(0)
+        fh.write(header.ljust(USERBLOCK_SIZE_V3, b"\x00"))
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _check_seal_v3(path: Path, fh, head: bytes) -> None:
+    m = _SEAL_LINE_V3.match(head)
+    if m is None:
+        raise MapError("damaged map header", where=path,
+                       hint="the file is damaged; rebuild it with reloc build-map")
+    bulk_line = m.group(3)
+    extents = [tuple(int(v) for v in item.split(b"+")) for item in bulk_line.split()[1:]]
+    expected = int(m.group(2))
+    end = os.fstat(fh.fileno()).st_size
+    size = end - USERBLOCK_SIZE_V3
+    if size != expected:
+        raise MapError(f"truncated map file ({end} of {expected + USERBLOCK_SIZE_V3} bytes)"
+                       if size < expected else
+                       f"map file has {size - expected} unexpected extra bytes", where=path,
+                       hint="the file is incomplete or damaged; rebuild it with reloc build-map")
+    pos = USERBLOCK_SIZE_V3
+    for off, length in extents:
+        if off < pos or off + length > end:
+            raise MapError("damaged map header (bulk extents)", where=path,
+                           hint="the file is damaged; rebuild it with reloc build-map")
+        pos = off + length
+    if _outside_digest(fh.fileno(), USERBLOCK_SIZE_V3, end, extents, bulk_line) != \
+            m.group(1).decode():
+        raise MapError("map file is damaged (checksum mismatch)", where=path,
+                       hint="rebuild it with reloc build-map")
+
 
 
 def check_target(target: str | Path, overwrite: bool) -> Path:
@@ -426,28 +561,148 @@ def _write_table(group: h5py.Group, table: FrameTable) -> None:
     group.create_dataset("recording", data=np.asarray(table.recording, np.int32))
 
 
-def write_map(target: str | Path, data: MapData, overwrite: bool = False) -> Path:
-    """Write ``data`` to ``target`` atomically; returns the target path."""
+def _write_attrs(h5: h5py.File, data: MapData, version: int) -> None:
+    a = h5.attrs
+    a["format_version"] = version
+    a["reloc_version"] = __version__
+    a["created_utc"] = data.created_utc or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    a["orb_config"] = json.dumps(data.orb_config.to_dict())
+    a["camera"] = json.dumps(data.camera.to_dict())
+    a["sequence_dir"] = data.sequence_dir
+    a["sequence_name"] = data.sequence_name
+    a["max_dt_s"] = float(data.max_dt_s)
+    a["holdout_every"] = int(data.holdout_every)
+    a["holdout_offset"] = int(data.holdout_offset)
+    a["build"] = json.dumps(data.build)
+    a["recordings"] = json.dumps([r.to_dict() for r in data.recordings])
+
+
+def _write_features_v2(h5: h5py.File, data: MapData) -> None:
+    feats = h5.create_group("features")
+    for name, dtype in _FEATURE_DTYPES.items():
+        feats.create_dataset(name, data=np.ascontiguousarray(getattr(data.features, name),
+                                                             dtype=dtype))
+    if data.index_blob is not None:
+        _write_index_attrs(h5, data).create_dataset(
+            "blob", data=np.asarray(data.index_blob, np.uint8))
+
+
+def _write_index_attrs(h5: h5py.File, data: MapData) -> h5py.Group:
+    idx = h5.create_group("index")
+    idx.attrs["kind"] = data.index_kind
+    idx.attrs["params"] = json.dumps(data.index_params)
+    return idx
+
+
+_WRITE_ROWS = 1 << 20  # rows per step when writing a bulk dataset
+_INDEX_ARRAYS = {"centroids": np.uint8, "top_centroids": np.uint8, "top_assign": np.int64,
+                 "list_offsets": np.int64}
+
+
+def _compact_keypoints(kp: Any) -> np.ndarray | None:
+    """The keypoint size of every octave (L,) float32 when the octaves are integers in
+    [0, 255] and every keypoint's size is its octave's (ORB's); else None."""
+    table: np.ndarray | None = None
+    for lo in range(0, len(kp), _WRITE_ROWS):
+        chunk = np.asarray(kp[lo:lo + _WRITE_ROWS], np.float32)
+        octave = chunk[:, 4]
+        if not (np.all(octave == np.round(octave)) and np.all((octave >= 0) & (octave < 256))):
+            return None
+        o = octave.astype(np.int64)
+        n_levels = int(o.max()) + 1 if len(o) else 0
+        if table is None or len(table) < n_levels:
+            grown = np.full(n_levels, np.nan, np.float32)
+            if table is not None:
+                grown[:len(table)] = table
+            table = grown
+        first = np.unique(o, return_index=True)
+        fresh = np.isnan(table[first[0]])
+        table[first[0][fresh]] = chunk[first[1][fresh], 2]
+        if not np.array_equal(table[o], chunk[:, 2]):
+            return None
+    return np.zeros(0, np.float32) if table is None else np.nan_to_num(table)
+
+
+def _row_dtype(n: int) -> Any:
+    return np.int32 if n < 2**31 else np.int64
+
+
+def _write_features_v3(h5: h5py.File, data: MapData) -> None:
+    """The bulk datasets, ``_WRITE_ROWS`` rows at a time, and their block digests."""
+    f = data.features
+    n = len(f)
+    feats = h5.create_group("features")
+    integrity = h5.create_group("integrity")
+    integrity.attrs["block_bytes"] = CHECK_BLOCK_BYTES
+
+    def bulk(name: str, dtype: Any, width: int | None,
+             rows: Callable[[int, int], np.ndarray]) -> None:
+        shape = (n,) if width is None else (n, width)
+        ds = feats.create_dataset(name, shape=shape, dtype=dtype)
+        hasher = BlockHasher(CHECK_BLOCK_BYTES)
+        for lo in range(0, n, _WRITE_ROWS):
+            hi = min(n, lo + _WRITE_ROWS)
+            chunk = np.ascontiguousarray(rows(lo, hi), dtype=dtype).reshape((hi - lo,)
+                                                                              + shape[1:])
+            ds[lo:hi] = chunk
+            hasher.update(chunk)
+        integrity.create_dataset(name, data=hasher.digests())
+
+    kp = f.keypoints
+    sizes = _compact_keypoints(kp)
+    if sizes is None:
+        bulk("keypoints", np.float32, 6, lambda a, b: kp[a:b])
+    else:
+        feats.create_dataset("size_by_octave", data=sizes)
+        bulk("keypoints_xy", np.float32, 2, lambda a, b: np.asarray(kp[a:b])[:, :2])
+        bulk("angle_deg", np.float32, None, lambda a, b: np.asarray(kp[a:b])[:, 3])
+        bulk("octave", np.uint8, None, lambda a, b: np.asarray(kp[a:b])[:, 4])
+        bulk("response", np.float32, None, lambda a, b: np.asarray(kp[a:b])[:, 5])
+    bulk("keypoints_undist", np.float32, 2, lambda a, b: f.keypoints_undist[a:b])
+    bulk("points_world", np.float32, 3, lambda a, b: f.points_world[a:b])
+    desc = f.descriptors
+    arrays = data.index_arrays
+    if arrays is not None and "code_rows" in arrays:
+        order = np.asarray(arrays["code_rows"], np.int64)
+        if len(order) < n:  # rows outside the index follow, in row order
+            rest = np.ones(n, bool)
+            rest[order] = False
+            order = np.concatenate([order, np.flatnonzero(rest)])
+        rd = _row_dtype(n)
+        slot = np.empty(n, rd)
+        slot[order] = np.arange(n, dtype=rd)
+        bulk("descriptors", np.uint8, DESCRIPTOR_BYTES, lambda a, b: desc[order[a:b]])
+        bulk("descriptor_row", rd, None, lambda a, b: order[a:b])
+        bulk("descriptor_slot", rd, None, lambda a, b: slot[a:b])
+        del slot
+        idx = _write_index_attrs(h5, data)
+        for name, dtype in _INDEX_ARRAYS.items():
+            idx.create_dataset(name, data=np.asarray(arrays[name], dtype))
+    else:
+        bulk("descriptors", np.uint8, DESCRIPTOR_BYTES, lambda a, b: desc[a:b])
+        if data.index_blob is not None:
+            _write_index_attrs(h5, data).create_dataset(
+                "blob", data=np.asarray(data.index_blob, np.uint8))
+
+
+def write_map(target: str | Path, data: MapData, overwrite: bool = False,
+              format_version: int = FORMAT_VERSION) -> Path:
+    """Write ``data`` to ``target`` atomically; returns the target path.
+
+    format_version 3 (the default) or 2 (what reloc wrote before: readable by older
+    versions; the index only as ``index_blob``)."""
+    if format_version not in WRITABLE_VERSIONS:
+        raise ValueError(f"format_version must be one of {WRITABLE_VERSIONS}")
     target = check_target(target, overwrite)
     data.validate()
+    if format_version == 2 and data.index_arrays is not None:
+        raise ValueError("format version 2 stores an index only as index_blob")
     remove_stale_partials(target)
     tmp = partial_path(target)
+    userblock = USERBLOCK_SIZE if format_version == 2 else USERBLOCK_SIZE_V3
     try:
-        with h5py.File(tmp, "w", libver="latest", userblock_size=USERBLOCK_SIZE) as h5:
-            a = h5.attrs
-            a["format_version"] = FORMAT_VERSION
-            a["reloc_version"] = __version__
-            a["created_utc"] = data.created_utc or time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                 time.gmtime())
-            a["orb_config"] = json.dumps(data.orb_config.to_dict())
-            a["camera"] = json.dumps(data.camera.to_dict())
-            a["sequence_dir"] = data.sequence_dir
-            a["sequence_name"] = data.sequence_name
-            a["max_dt_s"] = float(data.max_dt_s)
-            a["holdout_every"] = int(data.holdout_every)
-            a["holdout_offset"] = int(data.holdout_offset)
-            a["build"] = json.dumps(data.build)
-            a["recordings"] = json.dumps([r.to_dict() for r in data.recordings])
+        with h5py.File(tmp, "w", libver="latest", userblock_size=userblock) as h5:
+            _write_attrs(h5, data, format_version)
             cam = h5.create_group("camera")
             cam.create_dataset("K", data=data.camera.K)
             cam.create_dataset("dist", data=data.camera.dist_coeffs)
@@ -456,17 +711,15 @@ def write_map(target: str | Path, data: MapData, overwrite: bool = False) -> Pat
             frames.create_dataset("feature_offsets", data=np.asarray(data.feature_offsets,
                                                                      np.int64))
             _write_table(h5.create_group("heldout"), data.heldout)
-            feats = h5.create_group("features")
-            for name, dtype in _FEATURE_DTYPES.items():
-                feats.create_dataset(name, data=np.ascontiguousarray(getattr(data.features, name),
-                                                                     dtype=dtype))
-            if data.index_blob is not None:
-                idx = h5.create_group("index")
-                idx.create_dataset("blob", data=np.asarray(data.index_blob, np.uint8))
-                idx.attrs["kind"] = data.index_kind
-                idx.attrs["params"] = json.dumps(data.index_params)
+            if format_version == 2:
+                _write_features_v2(h5, data)
+            else:
+                _write_features_v3(h5, data)
             h5.flush()
-        _seal(tmp)  # also fsyncs
+        if format_version == 2:
+            _seal(tmp)  # also fsyncs
+        else:
+            _seal_v3(tmp)
         os.replace(tmp, target)
     except BaseException as exc:
         with contextlib.suppress(OSError):
@@ -580,6 +833,109 @@ def _array(h5: h5py.File, name: str, path: Path, mmap: bool) -> np.ndarray:
     return np.asarray(_dataset(h5, name, path))
 
 
+_V3_FEATURES = {  # stored per-feature datasets of format version 3: dtype, width
+    "keypoints_xy": (np.float32, 2), "angle_deg": (np.float32, None),
+    "octave": (np.uint8, None), "response": (np.float32, None),
+    "keypoints": (np.float32, 6), "keypoints_undist": (np.float32, 2),
+    "points_world": (np.float32, 3), "descriptors": (np.uint8, DESCRIPTOR_BYTES),
+    "descriptor_row": (None, None), "descriptor_slot": (None, None),
+}
+
+
+def _checked(h5: h5py.File, name: str, path: Path, mmap: bool, n: int,
+             block: int) -> CheckedArray:
+    """/features/<name> as a CheckedArray with its /integrity digests; checks its
+    dtype and shape (n rows)."""
+    arr = _array(h5, f"features/{name}", path, mmap)
+    dtype, width = _V3_FEATURES[name]
+    shape = (n,) if width is None else (n, width)
+    ok_dtype = arr.dtype.kind in "iu" if dtype is None else arr.dtype == dtype
+    if arr.shape != shape or not ok_dtype:
+        raise MapError(f"features/{name} is {arr.shape} {arr.dtype}, expected {shape} "
+                       f"{'int' if dtype is None else np.dtype(dtype)}", where=path)
+    return CheckedArray(np.ascontiguousarray(arr), _dataset(h5, f"integrity/{name}", path),
+                        block, f"features/{name}", path)
+
+
+def _features_v3(h5: h5py.File, path: Path, mmap: bool, poses: np.ndarray,
+                 offsets: np.ndarray, load_index: bool) -> tuple[Features, dict | None]:
+    """The features of a map of format version 3 (checked arrays, and rows derived from
+    them), and its index arrays when it stores an ivf layout."""
+    from reloc.geometry import quats_xyzw_to_matrices
+
+    n = int(offsets[-1])
+    block = int(_attr_of(h5, "integrity", "block_bytes", path))
+    if block < 1:
+        raise MapError("integrity block size is not positive", where=path)
+    names = [k for k in _V3_FEATURES if f"features/{k}" in h5]
+    compact = "keypoints" not in names
+    needed = ["keypoints_undist", "points_world", "descriptors"] + (
+        ["keypoints_xy", "angle_deg", "octave", "response"] if compact else ["keypoints"])
+    for k in needed:
+        if k not in names:
+            raise MapError(f"dataset /features/{k} is missing", where=path,
+                           hint="the map is incomplete; rebuild it with reloc build-map")
+    stored = {k: _checked(h5, k, path, mmap, n, block) for k in names}
+    if not mmap or sum(a.nbytes for a in stored.values()) < EAGER_CHECK_BYTES:
+        for a in stored.values():
+            a.check_all()
+    pw = stored["points_world"]
+    poses = np.asarray(poses, np.float64)
+
+    def points_cam(rows: np.ndarray) -> np.ndarray:
+        frame = np.searchsorted(offsets, rows, side="right") - 1
+        uf, inv = np.unique(frame, return_inverse=True)
+        R = quats_xyzw_to_matrices(poses[uf, 3:7])[inv]  # R_world_cam
+        d = np.asarray(pw[rows], np.float64) - poses[frame, :3]
+        return np.einsum("nji,nj->ni", R, d).astype(np.float32)
+
+    if compact:
+        sizes = np.asarray(_dataset(h5, "features/size_by_octave", path), np.float32)
+        xy, ang, octv, resp = (stored[k] for k in ("keypoints_xy", "angle_deg", "octave",
+                                                   "response"))
+        if len(sizes) == 0 and n:
+            raise MapError("features/size_by_octave is empty", where=path)
+
+        def keypoints(rows: np.ndarray) -> np.ndarray:
+            o = np.asarray(octv[rows])
+            if o.size and int(o.max()) >= len(sizes):
+                raise MapError("features/octave names an octave without a size", where=path,
+                               hint="the map is damaged; rebuild it")
+            return np.column_stack([xy[rows], sizes[o], ang[rows], o.astype(np.float32),
+                                    resp[rows]]).astype(np.float32)
+
+        kp: Any = DerivedArray(keypoints, n, (6,), np.float32)
+    else:
+        kp = stored["keypoints"]
+    codes = stored["descriptors"]
+    if "descriptor_slot" in stored:
+        slot = stored["descriptor_slot"]
+        desc: Any = DerivedArray(lambda rows: codes[np.asarray(slot[rows], np.int64)], n,
+                                 (DESCRIPTOR_BYTES,), np.uint8)
+    else:
+        desc = codes
+    feats = Features(
+        keypoints=kp, keypoints_undist=stored["keypoints_undist"], descriptors=desc,
+        depth_m=DerivedArray(lambda rows: points_cam(rows)[:, 2], n, (), np.float32),
+        points_cam=DerivedArray(points_cam, n, (3,), np.float32), points_world=pw)
+    arrays = None
+    if load_index and "index/list_offsets" in h5:
+        if "descriptor_row" not in stored:
+            raise MapError("dataset /features/descriptor_row is missing", where=path,
+                           hint="the map is incomplete; rebuild it with reloc build-map")
+        arrays = {k: np.asarray(_dataset(h5, f"index/{k}", path)) for k in _INDEX_ARRAYS}
+        arrays.update(codes=codes, code_rows=stored["descriptor_row"])
+    return feats, arrays
+
+
+def _attr_of(h5: h5py.File, group: str, name: str, path: Path) -> Any:
+    if group not in h5 or name not in h5[group].attrs:
+        raise MapError(f"attribute {name!r} of /{group} is missing", where=path,
+                       hint="the map is incomplete; rebuild it with reloc build-map")
+    value = h5[group].attrs[name]
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> MapData:
     """Read a map; raises MapError for anything wrong with it.
 
@@ -635,15 +991,31 @@ def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> Ma
             orb = _orb_config(_json_attr(h5, "orb_config", path), path)
             frames = _read_table(h5, "frames", path, version)
             offsets = np.asarray(_dataset(h5, "frames/feature_offsets", path), np.int64)
-            feats = Features(**{
-                name: _array(h5, f"features/{name}", path, mmap)
-                for name in _FEATURE_DTYPES
-            })
+            arrays = None
+            if version >= 3:  # the derived rows need frames and offsets that fit
+                if np.asarray(frames.index).ndim != 1:
+                    raise MapError(f"frames/index is {np.asarray(frames.index).shape}, "
+                                   "expected one dimension", where=path)
+                if len(frames) == 0:
+                    raise MapError("map has no frames", where=path,
+                                   hint="rebuild it from a sequence with depth and ground "
+                                   "truth")
+                if (offsets.shape != (len(frames) + 1,) or offsets[0] != 0
+                        or np.any(np.diff(offsets) < 0)):
+                    raise MapError("feature_offsets do not match the frames", where=path)
+                feats, arrays = _features_v3(h5, path, mmap, frames.t_world_cam, offsets,
+                                             load_index)
+            else:
+                feats = Features(**{
+                    name: _array(h5, f"features/{name}", path, mmap)
+                    for name in _FEATURE_DTYPES
+                })
             heldout = _read_table(h5, "heldout", path, version)
             blob = None
             kind, params = "", {}
             if load_index and "index" in h5:
-                blob = _array(h5, "index/blob", path, mmap)
+                if arrays is None:
+                    blob = _array(h5, "index/blob", path, mmap)
                 kind = str(h5["index"].attrs.get("kind", ""))
                 params = json.loads(h5["index"].attrs.get("params", "{}"))
                 if not isinstance(params, dict):
@@ -657,7 +1029,7 @@ def read_map(path: str | Path, load_index: bool = True, mmap: bool = True) -> Ma
                 holdout_every=int(_attr(h5, "holdout_every", path)),
                 holdout_offset=int(_attr(h5, "holdout_offset", path)),
                 build=_json_attr(h5, "build", path),
-                index_blob=blob, index_kind=kind, index_params=params,
+                index_blob=blob, index_arrays=arrays, index_kind=kind, index_params=params,
                 format_version=version, reloc_version=str(_attr(h5, "reloc_version", path)),
                 created_utc=str(_attr(h5, "created_utc", path)), path=path,
                 recordings=_recordings(h5, path, version),
@@ -703,7 +1075,7 @@ def describe_map(data: MapData, path: str | Path) -> dict[str, Any]:
         "holdout_every": data.holdout_every,
         "holdout_offset": data.holdout_offset,
         "n_features": int(counts.sum()),
-        "n_features_with_depth": int(np.isfinite(data.features.depth_m).sum()),
+        "n_features_with_depth": data.features.count_with_depth(),
         "features_per_frame": {"min": int(counts.min()), "mean": float(counts.mean()),
                                "max": int(counts.max())},
         "orb_config": data.orb_config.name,

@@ -80,7 +80,8 @@ def shard_paths(path: str | Path) -> list[Path]:
 def catalog(data: MapData) -> MapData:
     """``data`` without its features and index (``feature_offsets`` kept): the frames,
     held-out frames, recordings and settings, small enough to send between processes."""
-    return dataclasses.replace(data, features=Features.concatenate([]), index_blob=None)
+    return dataclasses.replace(data, features=Features.concatenate([]), index_blob=None,
+                               index_arrays=None)
 
 
 def write_manifest(path: str | Path, maps: list[str | Path]) -> Path:

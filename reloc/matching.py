@@ -137,13 +137,11 @@ class Retriever:
         self.mode = RetrievalMode(mode)
         self._index = None
         if self.mode is RetrievalMode.INDEX:
-            from reloc.index import DEFAULT_INDEX, build_index, load_index, use_default_threads
+            from reloc.index import DEFAULT_INDEX, build_index, load_map_index, use_default_threads
 
             use_default_threads()
-            if data.index_blob is not None and data.index_kind:
-                self._index = load_index(data.index_kind, data.index_blob, data.index_params,
-                                         descriptors=data.features.descriptors)
-            else:
+            self._index = load_map_index(data)
+            if self._index is None:
                 logger.warning("map has no stored index; building a %s index in memory "
                                "(rebuild the map to store one)", DEFAULT_INDEX)
                 self._index = build_index(DEFAULT_INDEX, data.features.descriptors)

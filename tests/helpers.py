@@ -195,3 +195,32 @@ def faiss_single_thread():
     set_num_threads(1)
     yield
     set_num_threads(before)
+
+
+def as_format_version_1(src, dst) -> None:
+    """The map ``src`` of format version 2 as reloc wrote format version 1 (no
+    recordings; unsealed) at ``dst``."""
+    import h5py
+
+    with h5py.File(src, "r") as a, h5py.File(dst, "w") as b:
+        for k, v in a.attrs.items():
+            if k != "recordings":
+                b.attrs[k] = v
+        b.attrs["format_version"] = 1
+        for g in a:
+            a.copy(g, b)
+        for g in ("frames", "heldout"):
+            del b[f"{g}/recording"]
+
+
+def as_format_version_2(src, dst):
+    """The map ``src`` (any version) written as format version 2 at ``dst``: an ivf
+    index as the faiss blob that version stored."""
+    from reloc.index import load_map_index
+    from reloc.mapdb import read_map, write_map
+
+    data = read_map(src)
+    index = load_map_index(data)
+    if data.index_arrays is not None:
+        data.index_blob, data.index_arrays = index.serialize(), None
+    return write_map(dst, data, format_version=2)

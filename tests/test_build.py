@@ -102,7 +102,7 @@ def test_summary_and_info(built):
     assert info.exit_code == 0
     data = read_map(path)
     assert f"{data.n_frames} mapped, {len(data.heldout)} held out" in info.output
-    assert "format         version 2" in info.output
+    assert "format         version 3" in info.output
 
 
 def test_build_summary_printed(tmp_path, fr3_dir):

@@ -606,8 +606,8 @@ MAP_CASES = {
     "text": (None, "not an HDF5 map file"),
     "empty": (None, "empty file (0 bytes)"),
     "half": (None, "truncated map file"),
-    "newer": (lambda h: h.attrs.__setitem__("format_version", 3),
-              "format_version 3 is not supported; this reloc"),
+    "newer": (lambda h: h.attrs.__setitem__("format_version", 4),
+              "format_version 4 is not supported; this reloc"),
     "older": (lambda h: h.attrs.__setitem__("format_version", 0),
               "format_version 0 is not supported"),
     "no_descriptors": (lambda h: h.__delitem__("features/descriptors"),
@@ -686,7 +686,9 @@ def test_damaged_byte_is_caught_by_the_seal(mini, tmp_path):
     data[len(data) // 3] ^= 0xFF
     p = tmp_path / "flipped.h5"
     p.write_bytes(bytes(data))
-    assert_one_line_error(run_cli("info", p), str(p), "checksum mismatch")
+    # a byte of the small parts: "checksum mismatch"; of a bulk dataset: "block N of
+    # /features/NAME fails its checksum" (a small map is checked whole when opened)
+    assert_one_line_error(run_cli("info", p), str(p), "map file is damaged")
 
 
 def test_unsealed_maps_still_read(mini, tmp_path):

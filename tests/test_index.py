@@ -40,6 +40,22 @@ def flip_bits(x: np.ndarray, n_bits: int, rng: np.random.Generator) -> np.ndarra
     return np.packbits(bits, axis=1)
 
 
+def assert_same_up_to_ties(a, b, queries, desc):
+    """Two k-NN results with equal distances, the rows of each its true distances, and
+    equal row sets below the k-th distance (at the k-th the scan order may choose)."""
+    (da, ra), (db, rb) = a, b
+    np.testing.assert_array_equal(da, db)
+    for d, r in ((da, ra), (db, rb)):
+        ok = r >= 0
+        np.testing.assert_array_equal(
+            POP[np.bitwise_xor(queries[:, None, :], desc[np.maximum(r, 0)])].sum(axis=2)[ok],
+            d[ok])
+    kth = da[:, -1:]
+    for i in range(len(da)):
+        below = da[i] < kth[i]
+        assert set(ra[i][below]) == set(rb[i][below])
+
+
 @pytest.fixture(scope="module", autouse=True)
 def one_thread():
     """One faiss thread: these searches are tiny, and spinning OpenMP threads on a busy
@@ -130,9 +146,12 @@ def test_serialize_round_trip(clustered, params):
     idx = build_index("ivf", desc, **params)
     blob = idx.serialize()
     assert blob.dtype == np.uint8 and blob.ndim == 1 and blob.size > desc.nbytes
-    back = load_index("ivf", blob, idx.params, descriptors=desc)
+    back = load_index("ivf", blob, idx.params, descriptors=desc)  # faiss' IndexBinaryIVF
     assert back.params["nprobe"] == idx.nprobe == back.nprobe
-    for a, b in zip(idx.search(queries, 6), back.search(queries, 6), strict=True):
+    assert_same_up_to_ties(idx.search(queries, 6), back.search(queries, 6), queries, desc)
+    again = load_index("ivf", None, idx.params, descriptors=desc,
+                       arrays={**idx.arrays(), "codes": desc[idx.arrays()["code_rows"]]})
+    for a, b in zip(idx.search(queries, 6), again.search(queries, 6), strict=True):
         np.testing.assert_array_equal(a, b)
     back.nprobe = 1  # search-time setting, changeable after loading
     assert back.nprobe == 1
@@ -177,7 +196,7 @@ def test_per_frame_subset_returns_original_rows(clustered):
     np.testing.assert_array_equal(
         POP[np.bitwise_xor(queries[:, None, :], desc[rows])].sum(axis=2), dist)
     back = load_index("ivf", idx.serialize(), idx.params, descriptors=desc)
-    np.testing.assert_array_equal(back.search(queries, 5)[1], rows)
+    assert_same_up_to_ties(back.search(queries, 5), (dist, rows), queries, desc)
     with pytest.raises(ValueError):
         build_index("ivf", desc, per_frame=10)  # needs offsets and responses
 
@@ -339,3 +358,27 @@ def test_frame_votes_edge_cases():
         frame_votes(np.zeros((1, 1)), np.array([[5]]), None, 2, feature_offsets=[0, 1, 2])
     with pytest.raises(ValueError, match="feature_frame or feature_offsets"):
         frame_votes(np.zeros((1, 1)), np.array([[1]]), None, 2)
+
+
+def test_ivf_scan_kernel_equals_numpy_twin_and_brute_force(clustered, monkeypatch):
+    """The compiled scan and its numpy twin give the k nearest of the probed lists by
+    (distance, row), which brute force over those lists gives too."""
+    desc, _, queries = clustered
+    idx = build_index("ivf", desc, nlist=64, nprobe=2)
+    monkeypatch.setenv("RELOC_KERNELS", "numpy")
+    twin = idx.search(queries, 8)
+    monkeypatch.delenv("RELOC_KERNELS")
+    from reloc import kernels
+
+    if kernels.enabled():
+        for a, b in zip(idx.search(queries, 8), twin, strict=True):
+            np.testing.assert_array_equal(a, b)
+    a = idx.arrays()
+    off, code_rows = a["list_offsets"], a["code_rows"]
+    _, lists = idx._index.search(queries, 2)
+    for i in range(0, len(queries), 37):
+        cand = np.concatenate([code_rows[off[li]:off[li + 1]] for li in lists[i]])
+        d = hamming(queries[i:i + 1], desc[cand])[0]
+        best = np.lexsort((cand, d))[:8]
+        np.testing.assert_array_equal(twin[0][i], d[best])
+        np.testing.assert_array_equal(twin[1][i], cand[best])

@@ -137,3 +137,30 @@ def test_two_threads_give_the_same_answers(fr1_map, fr1_dir):
         assert a == b
         n_localized += a["status"] == "localized"
     assert n_localized >= len(frames) - 1
+
+
+def test_maps_of_format_1_and_2_give_the_same_answers(fr1_map, fr1_dir, tmp_path):
+    """The map written as format version 2 (faiss' index blob, stored depth and camera
+    points) and converted to version 1 answers every query as the version-3 map does
+    (its index scanned by reloc's kernel, depth derived from the world points)."""
+    from helpers import as_format_version_1, as_format_version_2
+
+    from reloc.images import read_gray
+    from reloc.localize import Localizer, QueryInput
+
+    v2 = as_format_version_2(fr1_map, tmp_path / "v2.h5")
+    v1 = tmp_path / "v1.h5"
+    as_format_version_1(v2, v1)
+    maps = [read_map(p) for p in (fr1_map, v2, v1)]
+    assert [m.format_version for m in maps] == [3, 2, 1]
+    assert maps[1].index_blob is not None and maps[0].index_arrays is not None
+    assert fr1_map.stat().st_size < 0.65 * v2.stat().st_size
+    locs = [Localizer(m) for m in maps]
+    for i in range(0, len(maps[0].heldout), 4):
+        image = read_gray(fr1_dir / maps[0].heldout.rgb[i])
+        r3, r2, r1 = (loc.localize(QueryInput(image)) for loc in locs)
+        for r in (r2, r1):
+            assert (r.status, r.best_frame, r.n_inliers) == (r3.status, r3.best_frame,
+                                                             r3.n_inliers)
+            if r3.t_world_cam is not None:
+                np.testing.assert_allclose(r.t_world_cam, r3.t_world_cam, rtol=0, atol=1e-9)

@@ -7,15 +7,14 @@ from __future__ import annotations
 import hashlib
 import json
 
-import h5py
 import numpy as np
 import pytest
-from helpers import assert_one_line_error, make_mini_sequence, run_cli
+from helpers import assert_one_line_error, as_format_version_1, make_mini_sequence, run_cli
 
 from reloc.build import build_map
 from reloc.camera import PRESETS
 from reloc.evaluation import evaluate
-from reloc.mapdb import read_map
+from reloc.mapdb import read_map, write_map
 
 FR1_NAME = "rgbd_dataset_freiburg1_xyz"
 FR3_NAME = "rgbd_dataset_freiburg3_teddy"
@@ -126,25 +125,13 @@ def test_append_refuses_other_orb_settings_and_a_recording_twice(minis, tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.h5"]
 
 
-def _as_version_1(src, dst) -> None:
-    """The map as reloc wrote format version 1 (no recordings; unsealed)."""
-    with h5py.File(src, "r") as a, h5py.File(dst, "w") as b:
-        for k, v in a.attrs.items():
-            if k != "recordings":
-                b.attrs[k] = v
-        b.attrs["format_version"] = 1
-        for g in a:
-            a.copy(g, b)
-        for g in ("frames", "heldout"):
-            del b[f"{g}/recording"]
-
-
 def test_version_1_map_loads_as_one_recording(minis, tmp_path):
     a, _ = minis
-    new = tmp_path / "v2.h5"
+    new = tmp_path / "v3.h5"
     build_map(a, new, holdout_every=2, jobs=1, index="none")
+    v2 = write_map(tmp_path / "v2.h5", read_map(new), format_version=2)
     old = tmp_path / "v1.h5"
-    _as_version_1(new, old)
+    as_format_version_1(v2, old)
     data = read_map(old)
     assert data.format_version == 1
     assert len(data.recordings) == 1
@@ -155,9 +142,9 @@ def test_version_1_map_loads_as_one_recording(minis, tmp_path):
     np.testing.assert_array_equal(data.heldout.recording, np.zeros(len(data.heldout)))
     res = evaluate(a, old)
     assert res.summary["n_queries"] == 3 and res.summary["n_localized"] == 3
-    # a version-1 map can be appended to; the result is version 2
+    # a version-1 map can be appended to; the result is the current version
     out = tmp_path / "grown.h5"
     build_map(minis[1], out, append_to=old, jobs=1, index="none")
     grown = read_map(out)
-    assert grown.format_version == 2 and [r.name for r in grown.recordings] == [
+    assert grown.format_version == 3 and [r.name for r in grown.recordings] == [
         "rgbd_dataset_freiburg3_a", "rgbd_dataset_freiburg1_b"]
