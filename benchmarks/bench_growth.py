@@ -63,7 +63,7 @@ What is measured (each map size in fresh processes)
   left with the same settings is reused: the row says so and gives its build time.
 * ``load_s``: ``read_map`` (integrity check of the small parts -- tables, centroids,
   block digests --, reading the tables; the per-feature arrays and the index lists are
-  memory maps, their 64 KiB blocks checked when a query first reads them) plus
+  memory maps, their 4 KiB blocks checked when a query first reads them) plus
   ``Localizer`` (the index's coarse quantizer from its centroids), median of 3 loads in
   one process; the file was just written, so it is in the page cache (a cold read from
   disk adds the disk's time for what is read). ``first_query_ms``: the first query

@@ -43,6 +43,8 @@ from reloc.errors import MapError, SequenceError
 from reloc.features import OrbConfig
 from reloc.layouts import count_frames, open_recording
 from reloc.mapdb import (
+    FEATURE_DTYPES,
+    FEATURE_WIDTHS,
     Features,
     FrameTable,
     MapData,
@@ -254,14 +256,16 @@ def _run(
     groups: list[tuple[Path, Camera, list[FrameSpec]]], orb: OrbConfig,
     pool: ProcessPoolExecutor | None, workers: int,
     progress: Callable[[Iterable], Iterable] | None,
-) -> list[FrameArrays]:
-    """``frame_arrays`` of every frame of every (root, camera, specs) group, in order: in
-    this process without a pool, else in the pool's workers (told to exit on return,
-    stopped at once on an error; the caller joins them with ``pool.shutdown(wait=True)``)."""
+    consume: Callable[[Iterable[FrameArrays]], Any] = list,
+) -> Any:
+    """``consume`` of the ``frame_arrays`` of every frame of every (root, camera, specs)
+    group, in order, as they come: in this process without a pool, else in the pool's
+    workers (told to exit on return, stopped at once on an error; the caller joins them
+    with ``pool.shutdown(wait=True)``)."""
     wrap = progress or (lambda it: it)
     if pool is None:
         flat = [(root, cam, spec) for root, cam, specs in groups for spec in specs]
-        return [frame_arrays(root, spec, cam, orb) for root, cam, spec in wrap(flat)]
+        return consume(frame_arrays(root, spec, cam, orb) for root, cam, spec in wrap(flat))
     try:
         with _workers_ignore_sigint():  # a submit may start a worker
             futures = [pool.submit(run_chunk, root, cam, orb, specs[a:b])
@@ -272,7 +276,7 @@ def _run(
             for fut in futures:
                 yield from fut.result()
 
-        out = list(wrap(results()))
+        out = consume(wrap(results()))
     except BaseException:
         _stop_pool(pool)
         raise
@@ -368,6 +372,58 @@ def _check_append(old: MapData, orb: OrbConfig | None, roots: list[Path], path: 
     return old.orb_config
 
 
+class _Spool:
+    """The per-feature arrays of a build, appended frame by frame to unnamed temporary
+    files in the output's folder (``tempfile.TemporaryFile``: gone when closed or when
+    the process dies) instead of held in memory; ``features()`` maps them back
+    (``reloc.mapdb.Features`` of read-only memory maps)."""
+
+    def __init__(self, target: Path):
+        import tempfile
+
+        folder = target.parent if str(target.parent) else Path(".")
+        self._files = {name: tempfile.TemporaryFile(dir=folder) for name in FEATURE_DTYPES}
+        self.counts: list[int] = []  # features per frame appended by ``extend``
+        self.n_with_depth = 0
+        self.n_rows = 0
+
+    def _write(self, rows: Features | FrameArrays) -> None:
+        for name, dtype in FEATURE_DTYPES.items():
+            self._files[name].write(np.ascontiguousarray(getattr(rows, name), dtype).data)
+        self.n_rows += len(rows.descriptors)
+
+    def copy_from(self, features: Features) -> None:
+        """Append the rows of an existing map's features, a chunk at a time."""
+        step = 1 << 20
+        for lo in range(0, len(features), step):
+            self._write(Features(*(np.asarray(getattr(features, n)[lo:lo + step])
+                                   for n in FEATURE_DTYPES)))
+
+    def extend(self, frames: Iterable[FrameArrays]) -> _Spool:
+        for fa in frames:
+            self._write(fa)
+            self.counts.append(len(fa.descriptors))
+            self.n_with_depth += int(np.isfinite(fa.depth_m).sum())
+        return self
+
+    def features(self) -> Features:
+        n = self.n_rows
+        arrays = {}
+        for name, dtype in FEATURE_DTYPES.items():
+            width = FEATURE_WIDTHS[name]
+            shape = (n,) if width is None else (n, width)
+            fh = self._files[name]
+            fh.flush()
+            arrays[name] = (np.memmap(fh, dtype, "r", shape=shape).view(np.ndarray)
+                            if n else np.zeros(shape, dtype))
+        return Features(**arrays)
+
+    def remove(self) -> None:
+        """Close the files (their space is freed once no map of them is left)."""
+        for fh in self._files.values():
+            fh.close()
+
+
 def build_map(
     sequence_dir: str | Path | list[str | Path],
     output: str | Path | None,
@@ -444,6 +500,7 @@ def build_map(
     early = min(jobs, sum(count_frames(r) for r in roots)) if scheduler is None else 0
     pool = _start_pool(early) if early > 1 else None
     worker_peaks: dict[str, int] = {}
+    spool: _Spool | None = None
     try:
         recs: list[_Recorded] = []
         for root, pose_file in zip(roots, pose_files, strict=True):
@@ -470,23 +527,28 @@ def build_map(
             pool = None
         t_read = time.perf_counter()
         groups = [(r.seq.root, r.camera, [frame_spec(fr) for fr in r.mapped]) for r in recs]
+        spool = _Spool(target)  # the features go to disk as they come
+        if old is not None:
+            spool.copy_from(old.features)
         if scheduler is None:
-            parts = _run(groups, orb, pool, early, progress)
+            _run(groups, orb, pool, early, progress, consume=spool.extend)
         else:
             from reloc import distributed
 
             with distributed.connect(scheduler) as client:
                 jobs = distributed.n_workers(client)
-                parts = distributed.extract(groups, orb, client, send_images=send_images,
-                                            progress=progress, chunks=_chunks)
+                distributed.extract(groups, orb, client, send_images=send_images,
+                                    progress=progress, chunks=_chunks, consume=spool.extend)
                 worker_peaks = distributed.worker_peak_rss(client)
     except BaseException:
         if pool is not None:
             _stop_pool(pool)
+        if spool is not None:
+            spool.remove()
         raise
     t_extract = time.perf_counter()
     try:
-        data = _assemble(old, recs, parts, orb, max_dt_s, holdout_every, holdout_offset,
+        data = _assemble(old, recs, spool, orb, max_dt_s, holdout_every, holdout_offset,
                          jobs, selection)
         features = data.features
         if index is None:
@@ -502,10 +564,11 @@ def build_map(
         write_map(target, data, overwrite=overwrite)
         t_end = time.perf_counter()
     finally:
+        spool.remove()
         if pool is not None:  # the workers have exited meanwhile
             pool.shutdown(wait=True)
-    n_feat = np.array([len(p.descriptors) for p in parts])
-    valid = sum(int(np.isfinite(p.depth_m).sum()) for p in parts)
+    n_feat = np.array(spool.counts)
+    valid = spool.n_with_depth
     skipped_all: dict[str, int] = {}
     for r in recs:
         for k, v in r.skipped.items():
@@ -541,20 +604,19 @@ def _recording_report(r: _Recorded) -> dict:
             "n_mapped": len(r.mapped), "n_heldout": len(r.heldout), "skipped": r.skipped}
 
 
-def _assemble(old: MapData | None, recs: list[_Recorded], parts: list[FrameArrays],
+def _assemble(old: MapData | None, recs: list[_Recorded], spool: _Spool,
               orb: OrbConfig, max_dt_s: float, holdout_every: int, holdout_offset: int,
               jobs: int, selection: FrameSelection) -> MapData:
-    """The ``MapData`` of the new recordings' frames (after those of ``old``, if any)."""
+    """The ``MapData`` of the new recordings' frames (after those of ``old``, if any),
+    their features those of ``spool`` (which holds ``old``'s first)."""
     first = len(old.recordings) if old is not None else 0
     frames = [old.frames] if old is not None else []
     heldout = [old.heldout] if old is not None else []
-    features = [old.features] if old is not None else []
     counts = [np.diff(old.feature_offsets)] if old is not None else []
     for i, r in enumerate(recs):
         frames.append(_table(r.mapped, first + i))
         heldout.append(_table(r.heldout, first + i))
-    features += [Features(*p) for p in parts]
-    counts.append(np.array([len(p.descriptors) for p in parts], np.int64))
+    counts.append(np.array(spool.counts, np.int64))
     offsets = np.concatenate([[0], np.cumsum(np.concatenate(counts))]).astype(np.int64)
     recordings = (list(old.recordings) if old is not None else []) + [
         Recording(r.seq.name, str(r.seq.root.resolve()), r.camera, r.seq.poses_source)
@@ -570,7 +632,7 @@ def _assemble(old: MapData | None, recs: list[_Recorded], parts: list[FrameArray
         build_info = {**old.build, "appended": [*old.build.get("appended", []), build_info]}
     return MapData(
         camera=recordings[0].camera, orb_config=orb, frames=FrameTable.concatenate(frames),
-        feature_offsets=offsets, features=Features.concatenate(features),
+        feature_offsets=offsets, features=spool.features(),
         heldout=FrameTable.concatenate(heldout),
         sequence_dir=recordings[0].sequence_dir, sequence_name=recordings[0].name,
         max_dt_s=old.max_dt_s if old is not None else max_dt_s,

@@ -134,9 +134,11 @@ def _read_blobs(root: Path, specs) -> list[tuple[bytes, bytes]]:
 
 def extract(groups: list[tuple[Path, Any, list]], orb: Any, client: Any, *,
             send_images: bool = False, progress: Callable[[Iterable], Iterable] | None = None,
-            chunks: Callable[[int, int], list[tuple[int, int]]]) -> list:
-    """``frame_arrays`` of every frame of every (root, camera, specs) group, in order, as
-    Dask tasks over the chunks ``chunks(n_frames, n_workers)`` of each group. A
+            chunks: Callable[[int, int], list[tuple[int, int]]],
+            consume: Callable[[Iterable], Any] = list) -> Any:
+    """``consume`` of the ``frame_arrays`` of every frame of every (root, camera, specs)
+    group, in order, as they arrive, computed as Dask tasks over the chunks
+    ``chunks(n_frames, n_workers)`` of each group. A
     ``reloc.RelocError`` of a frame is raised as it is; a task lost with its worker
     ``TASK_RETRIES`` times raises SchedulerError."""
     workers = n_workers(client)
@@ -153,7 +155,7 @@ def extract(groups: list[tuple[Path, Any, list]], orb: Any, client: Any, *,
             yield from _raising_errors(fut.result())
 
     try:
-        return list((progress or (lambda it: it))(results()))
+        return consume((progress or (lambda it: it))(results()))
     except RelocError:
         raise
     except Exception as exc:  # KilledWorker, CommClosedError, ...

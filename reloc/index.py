@@ -87,6 +87,7 @@ quantizers); indexes read back from a blob own theirs.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import os
@@ -455,6 +456,17 @@ def _quantizer(fine: np.ndarray, top: np.ndarray | None, fine_top: np.ndarray | 
     return quantizer, (top_q, quantizer)
 
 
+_SCAN_MIN_QUERIES = 64  # fewer queries per thread are scanned in the calling thread
+
+
+@functools.cache
+def _scan_pool() -> Any:
+    """Threads for the list scan (the kernel releases the GIL), made on first use."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(max_workers=8, thread_name_prefix="reloc-ivf-scan")
+
+
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], np.int64)
 
 
@@ -575,10 +587,18 @@ class IVFIndex(DescriptorIndex):
         codes, rows = _raw(codes), _raw(rows)
         from reloc import kernels
 
-        if kernels.enabled():
-            return kernels.ivf_scan(q.view(np.uint64), codes.view(np.uint64), rows, starts,
-                                    ends, k)
-        return _scan_numpy(q, codes, rows, starts, ends, k)
+        if not kernels.enabled():
+            return _scan_numpy(q, codes, rows, starts, ends, k)
+        qw, cw = q.view(np.uint64), codes.view(np.uint64)
+        threads = min(get_num_threads(), m // _SCAN_MIN_QUERIES)
+        if threads <= 1:
+            return kernels.ivf_scan(qw, cw, rows, starts, ends, k)
+        # the kernel releases the GIL: split the queries over threads (faiss' count)
+        cuts = np.linspace(0, m, threads + 1).astype(int)
+        parts = list(_scan_pool().map(
+            lambda ab: kernels.ivf_scan(qw[ab[0]:ab[1]], cw, rows, starts[ab[0]:ab[1]],
+                                        ends[ab[0]:ab[1]], k), zip(cuts[:-1], cuts[1:])))
+        return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
 
     def serialize(self) -> np.ndarray:
         """The index as a faiss ``IndexBinaryIVF`` blob (as maps of format version 2

@@ -41,7 +41,7 @@ Root attributes
     has them as before): depth_m (N,) and points_cam (N, 3) float32 -- the world point
     in the frame's camera (z is the depth) -- and keypoints (N, 6) float32
     ``x y size angle octave response``.
-``/integrity/<name>`` (blocks, 32) uint8: SHA-256 of every 64 KiB block of the bulk
+``/integrity/<name>`` (blocks, 32) uint8: SHA-256 of every 4 KiB block of the bulk
     dataset /features/<name> (attribute ``block_bytes`` of /integrity).
 ``/index`` (optional) attributes ``kind`` and ``params`` (JSON); for ivf the layout
     (``reloc.index.IVFIndex``): centroids (nlist, 32) uint8, top_centroids (ntop, 32)
@@ -196,6 +196,8 @@ _FEATURE_DTYPES = {
 }
 _FEATURE_WIDTH = {"keypoints": 6, "keypoints_undist": 2, "descriptors": 32, "depth_m": None,
                   "points_cam": 3, "points_world": 3}
+# the in-memory ``Features`` columns: dtype, and width (None: one value per row)
+FEATURE_DTYPES, FEATURE_WIDTHS = _FEATURE_DTYPES, _FEATURE_WIDTH
 
 
 @dataclass
@@ -445,7 +447,9 @@ USERBLOCK_SIZE_V3 = 4096
 _SEAL_LINE_V3 = re.compile(
     rb"^RELOC-MAP 2\nsha256-outside-bulk ([0-9a-f]{64})\nsize (\d{1,20})\n"
     rb"(bulk(?: \d{1,20}\+\d{1,20})*\n)\x00*$")
-CHECK_BLOCK_BYTES = 64 << 10  # per-block digests of the bulk datasets (format version 3)
+# per-block digests of the bulk datasets (format version 3): 0.8 % of their size; small
+# blocks, because a frame's descriptors lie scattered over the index's lists
+CHECK_BLOCK_BYTES = 4 << 10
 # a map whose bulk datasets are smaller than this has them checked whole when opened
 EAGER_CHECK_BYTES = 32 << 20
 
@@ -853,7 +857,7 @@ def _checked(h5: h5py.File, name: str, path: Path, mmap: bool, n: int,
     if arr.shape != shape or not ok_dtype:
         raise MapError(f"features/{name} is {arr.shape} {arr.dtype}, expected {shape} "
                        f"{'int' if dtype is None else np.dtype(dtype)}", where=path)
-    return CheckedArray(np.ascontiguousarray(arr), _dataset(h5, f"integrity/{name}", path),
+    return CheckedArray(np.ascontiguousarray(arr), _array(h5, f"integrity/{name}", path, mmap),
                         block, f"features/{name}", path)
 
 

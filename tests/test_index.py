@@ -373,6 +373,12 @@ def test_ivf_scan_kernel_equals_numpy_twin_and_brute_force(clustered, monkeypatc
     if kernels.enabled():
         for a, b in zip(idx.search(queries, 8), twin, strict=True):
             np.testing.assert_array_equal(a, b)
+        set_num_threads(2)  # the queries split over two scanning threads
+        try:
+            for a, b in zip(idx.search(queries, 8), twin, strict=True):
+                np.testing.assert_array_equal(a, b)
+        finally:
+            set_num_threads(1)
     a = idx.arrays()
     off, code_rows = a["list_offsets"], a["code_rows"]
     _, lists = idx._index.search(queries, 2)
