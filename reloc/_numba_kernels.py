@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from numba.extending import intrinsic
 
 _jit = numba.njit(cache=True, nogil=True)
 
@@ -101,21 +102,32 @@ def normal_equations(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta):  # pra
     return H, g, n_used
 
 
+@intrinsic
+def _ctpop(typingctx, x):  # pragma: no cover - compiled
+    """The CPU's population count of a uint64 (LLVM ctpop)."""
+    sig = numba.types.uint64(numba.types.uint64)
+
+    def codegen(context, builder, signature, args):
+        return builder.ctpop(args[0])
+
+    return sig, codegen
+
+
 @_jit
 def ivf_scan(q, codes, rows, starts, ends, k, out_d, out_r):  # pragma: no cover - compiled
-    m = q.shape[0]
-    words = q.shape[1]
-    for i in range(m):
+    # 4 words (256-bit descriptors) unrolled; the current k-th (distance, row) in locals
+    for i in range(q.shape[0]):
+        q0, q1, q2, q3 = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
         n = 0
+        worst_d, worst_r = 1 << 30, 0
         for p in range(starts.shape[1]):
             for j in range(starts[i, p], ends[i, p]):
-                d = 0
-                for w in range(words):
-                    d += int(popcount64(q[i, w] ^ codes[j, w]))
-                if n == k and d > out_d[i, k - 1]:
+                d = int(_ctpop(q0 ^ codes[j, 0]) + _ctpop(q1 ^ codes[j, 1])
+                        + _ctpop(q2 ^ codes[j, 2]) + _ctpop(q3 ^ codes[j, 3]))
+                if n == k and d > worst_d:
                     continue
                 r = rows[j]
-                if n == k and d == out_d[i, k - 1] and r > out_r[i, k - 1]:
+                if n == k and d == worst_d and r > worst_r:
                     continue
                 pos = n if n < k else k - 1
                 while pos > 0 and (out_d[i, pos - 1] > d
@@ -127,3 +139,5 @@ def ivf_scan(q, codes, rows, starts, ends, k, out_d, out_r):  # pragma: no cover
                 out_r[i, pos] = r
                 if n < k:
                     n += 1
+                if n == k:
+                    worst_d, worst_r = out_d[i, k - 1], out_r[i, k - 1]

@@ -94,6 +94,8 @@ class CheckedArray:
         self._ok = np.zeros(n_blocks, bool)
         self._all_ok = n_blocks == 0
         self._lock = threading.Lock()
+        # unchecked blocks before block b (n_blocks+1,), for range look-ups; None: stale
+        self._unchecked_before: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -107,9 +109,10 @@ class CheckedArray:
         return self.unchecked.nbytes
 
     def _check_blocks(self, blocks: np.ndarray) -> None:
-        todo = blocks[~self._ok[blocks]]
-        if len(todo) == 0:
+        seen = self._ok[blocks]
+        if seen.all():  # the common case once a map is warm: no sort, no copy
             return
+        todo = blocks[~seen]
         with self._lock:
             for b in np.unique(todo):
                 if self._ok[b]:
@@ -122,6 +125,7 @@ class CheckedArray:
                                    hint="rebuild it with reloc build-map")
                 self._ok[b] = True
             self._all_ok = bool(self._ok.all())
+            self._unchecked_before = None
 
     def check_all(self) -> None:
         if not self._all_ok:
@@ -139,6 +143,12 @@ class CheckedArray:
             return
         b0 = s * self._row_bytes // self.block
         b1 = (e * self._row_bytes - 1) // self.block
+        before = self._unchecked_before
+        if before is None:
+            before = np.concatenate([[0], np.cumsum(~self._ok, dtype=np.int64)])
+            self._unchecked_before = before
+        if not np.any(before[b1 + 1] - before[b0]):  # every block already checked
+            return
         counts = b1 - b0 + 1
         first = np.repeat(b0 - np.cumsum(counts) + counts, counts)
         self._check_blocks(first + np.arange(int(counts.sum())))
@@ -146,10 +156,14 @@ class CheckedArray:
     def _check_rows(self, rows: np.ndarray) -> None:
         if self._all_ok or rows.size == 0:
             return
-        r = rows.astype(np.int64).ravel() % max(1, len(self))
-        lo = r * self._row_bytes // self.block
-        hi = (r * self._row_bytes + self._row_bytes - 1) // self.block
-        self._check_blocks(np.unique(np.concatenate([lo, hi])))
+        r = rows.ravel().astype(np.int64, copy=False)
+        if r.min() < 0:
+            r = r % len(self)
+        first = r * self._row_bytes
+        self._check_blocks(first // self.block)
+        if self.block % self._row_bytes:  # a row may end in the next block
+            first += self._row_bytes - 1
+            self._check_blocks(first // self.block)
 
     def __getitem__(self, key: Any) -> Any:
         sel, _, scalar = _rows_of(key, len(self))

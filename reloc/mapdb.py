@@ -885,13 +885,27 @@ def _features_v3(h5: h5py.File, path: Path, mmap: bool, poses: np.ndarray,
             a.check_all()
     pw = stored["points_world"]
     poses = np.asarray(poses, np.float64)
+    rotations: list[np.ndarray] = []  # R_world_cam (F, 3, 3) of every frame, made once
+    centres = np.ascontiguousarray(poses[:, :3])
+
+    def offset_from_camera(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The frame of each row (R,) and its world point minus the frame's camera centre
+        (R, 3) float64."""
+        if not rotations:
+            R = quats_xyzw_to_matrices(poses[:, 3:7])
+            rotations.extend([R, np.ascontiguousarray(R[:, :, 2])])  # and the optical axes
+        frame = np.searchsorted(offsets, rows, side="right") - 1
+        return frame, np.asarray(pw[rows], np.float64) - centres[frame]
 
     def points_cam(rows: np.ndarray) -> np.ndarray:
-        frame = np.searchsorted(offsets, rows, side="right") - 1
-        uf, inv = np.unique(frame, return_inverse=True)
-        R = quats_xyzw_to_matrices(poses[uf, 3:7])[inv]  # R_world_cam
-        d = np.asarray(pw[rows], np.float64) - poses[frame, :3]
-        return np.einsum("nji,nj->ni", R, d).astype(np.float32)
+        frame, d = offset_from_camera(rows)
+        return np.einsum("nji,nj->ni", rotations[0][frame], d).astype(np.float32)
+
+    def depth_m(rows: np.ndarray) -> np.ndarray:
+        frame, d = offset_from_camera(rows)
+        axis = rotations[1][frame]
+        return (d[:, 0] * axis[:, 0] + d[:, 1] * axis[:, 1]
+                + d[:, 2] * axis[:, 2]).astype(np.float32)
 
     if compact:
         sizes = np.asarray(_dataset(h5, "features/size_by_octave", path), np.float32)
@@ -920,7 +934,7 @@ def _features_v3(h5: h5py.File, path: Path, mmap: bool, poses: np.ndarray,
         desc = codes
     feats = Features(
         keypoints=kp, keypoints_undist=stored["keypoints_undist"], descriptors=desc,
-        depth_m=DerivedArray(lambda rows: points_cam(rows)[:, 2], n, (), np.float32),
+        depth_m=DerivedArray(depth_m, n, (), np.float32),
         points_cam=DerivedArray(points_cam, n, (3,), np.float32), points_world=pw)
     arrays = None
     if load_index and "index/list_offsets" in h5:
