@@ -28,8 +28,8 @@ synthesis is fast -- and every keypoint response is multiplied by exp(N(0, 0.1^2
 each frame). Keypoint positions play no part in retrieval and are not synthesized.
 Each synthetic frame therefore looks like a frame taken near real frame s, and the
 map holds ~frames/F near-copies of every real frame. Reported: build time
-(training + adding), index memory (``nbytes``: 40 bytes per descriptor + centroids)
-and the growth of the process RSS while building, search time per query (median,
+(training + assigning), index memory (``nbytes``: 36 bytes per descriptor, its code and
+row, + centroids) and the growth of the process RSS while building, search time per query (median,
 p95; 1 and 2 threads), recall@1 / recall@k against exact k-NN over the same
 synthetic map, and vote agreement. Exact search of the whole map is done only
 within ``--exact-budget`` Hamming distance evaluations per scale (default 3e10,

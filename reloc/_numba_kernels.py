@@ -141,3 +141,17 @@ def ivf_scan(q, codes, rows, starts, ends, k, out_d, out_r):  # pragma: no cover
                     n += 1
                 if n == k:
                     worst_d, worst_r = out_d[i, k - 1], out_r[i, k - 1]
+
+
+@_jit
+def block_checksums(words, pos, ids, keys, mults, out):  # pragma: no cover - compiled
+    w = keys.shape[0]
+    for t in range(pos.shape[0]):
+        h = np.uint64(ids[t] + 1) * np.uint64(0x9E3779B97F4A7C15)
+        base = pos[t] * w
+        for i in range(w):
+            h += (words[base + i] ^ keys[i]) * mults[i]
+        h ^= h >> np.uint64(29)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(32)
+        out[t] = h

@@ -11,7 +11,10 @@ recordings to an existing map without extracting its frames again.
 
 With ``jobs > 1`` spawned worker processes (started before the folders are read)
 run the same per-frame code, ``reloc._buildworker.frame_arrays``: the map does not
-depend on the number of jobs.
+depend on the number of jobs. Every frame's arrays go to unnamed temporary files in
+the output's folder as they arrive (``_Spool``), mapped back for the index (trained on
+a sample, filled a chunk at a time) and the writer (a chunk at a time), so the build
+never holds the map's features in memory.
 """
 
 from __future__ import annotations

@@ -78,3 +78,14 @@ def ivf_scan(q: np.ndarray, codes: np.ndarray, rows: np.ndarray, starts: np.ndar
     out_r = np.full((m, k), -1, np.int64)
     _compiled().ivf_scan(q, codes, rows, starts, ends, int(k), out_d, out_r)
     return out_d, out_r
+
+
+def block_checksums(words: np.ndarray, pos: np.ndarray, ids: np.ndarray, keys: np.ndarray,
+                    mults: np.ndarray) -> np.ndarray:
+    """``reloc.maparrays`` block checksums (twin: its ``_sums_numpy``): of the blocks of
+    W = len(keys) words starting at words[pos[t] * W], numbered ids[t]; words (n * W,)
+    uint64, pos / ids (B,) int64, keys / mults (W,) uint64 -> (B,) uint64."""
+    out = np.empty(len(pos), np.uint64)
+    _compiled().block_checksums(words, np.ascontiguousarray(pos, np.int64),
+                                np.ascontiguousarray(ids, np.int64), keys, mults, out)
+    return out

@@ -1,8 +1,8 @@
 """The per-feature arrays of a map of format version 3, as ``reloc.mapdb.read_map`` gives them.
 
 ``CheckedArray``: a stored dataset, read-only (a memory map of the file, or read into
-memory), whose bytes are split into ``block_bytes`` blocks with a SHA-256 digest each
-(stored in the map, and checked when the map is opened). A block is checked against
+memory), whose bytes are split into ``block_bytes`` blocks with a 64-bit checksum each
+(``block_checksums``; stored in the map, and checked when the map is opened). A block is checked against
 its digest the first time a read touches it: indexing (``a[rows]``, ``a[lo:hi]``,
 ``a[rows, cols]``), ``np.asarray(a)`` (all blocks), or ``check_ranges`` (the
 retrieval index, before it scans lists). A damaged block raises ``MapError`` naming
@@ -18,7 +18,7 @@ Both have ``shape``, ``dtype``, ``ndim`` and ``len`` like the arrays they stand 
 
 from __future__ import annotations
 
-import hashlib
+import functools
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -28,8 +28,64 @@ import numpy as np
 
 from reloc.errors import MapError
 
-DIGEST_BYTES = 32
+CHECKSUM = "mul64-v1"  # the name of the block checksum below, stored in the map
 _CHUNK_ROWS = 1 << 20  # rows per step when a whole derived array is computed
+_PHI, _MIX = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9)
+
+
+@functools.cache
+def _constants(words: int) -> tuple[np.ndarray, np.ndarray]:
+    """The keys k_i and odd multipliers m_i of a block of ``words`` 64-bit words."""
+    rng = np.random.default_rng(0x5EED)
+    keys = rng.integers(0, 2**63, words, dtype=np.uint64) * np.uint64(2)
+    mults = rng.integers(0, 2**63, words, dtype=np.uint64) * np.uint64(2) + np.uint64(1)
+    return keys, mults
+
+
+def _sums_numpy(words: np.ndarray, pos: np.ndarray, ids: np.ndarray, keys: np.ndarray,
+                mults: np.ndarray) -> np.ndarray:
+    """Twin of ``reloc.kernels.block_checksums``: the checksum of the block of words
+    starting at word pos[t] * W, numbered ids[t]."""
+    w = len(keys)
+    out = np.empty(len(pos), np.uint64)
+    with np.errstate(over="ignore"):
+        for lo in range(0, len(pos), 256):
+            x = words[pos[lo:lo + 256, None] * w + np.arange(w)]
+            h = (ids[lo:lo + 256].astype(np.uint64) + np.uint64(1)) * _PHI
+            h = h + ((x ^ keys) * mults).sum(axis=1, dtype=np.uint64)
+            h ^= h >> np.uint64(29)
+            h *= _MIX
+            h ^= h >> np.uint64(32)
+            out[lo:lo + 256] = h
+    return out
+
+
+def block_checksums(data: np.ndarray, block_bytes: int, blocks: np.ndarray,
+                    first: int = 0) -> np.ndarray:
+    """(B,) uint64 checksums of the ``block_bytes`` blocks ``blocks`` of the bytes
+    ``data`` (1-D uint8; the last block zero-padded), numbered from ``first``: h =
+    (id + 1) * phi + sum_i (w_i xor k_i) * m_i over the block's 64-bit words w_i (m_i
+    odd, so any one flipped bit changes it), then splitmix64's finalizer. Not a
+    cryptographic digest: it catches damage, not forgery. Compiled by ``reloc.kernels``
+    when numba is there (~GB/s), else numpy."""
+    from reloc import kernels
+
+    w = block_bytes // 8
+    keys, mults = _constants(w)
+    blocks = np.asarray(blocks, np.int64)
+    n_full = data.size // block_bytes
+    sums = kernels.block_checksums if kernels.enabled() else _sums_numpy
+    out = np.empty(len(blocks), np.uint64)
+    full = blocks < n_full
+    if full.any():
+        words = data[:n_full * block_bytes].view(np.uint64)
+        out[full] = sums(words, blocks[full], blocks[full] + first, keys, mults)
+    if not full.all():  # the partial last block, zero-padded
+        tail = np.zeros(block_bytes, np.uint8)
+        tail[:data.size - n_full * block_bytes] = data[n_full * block_bytes:]
+        out[~full] = sums(tail.view(np.uint64), np.zeros(1, np.int64),
+                          np.array([n_full + first], np.int64), keys, mults)[0]
+    return out
 
 
 def _rows_of(key: Any, n: int) -> tuple[Any, tuple, bool]:
@@ -42,38 +98,40 @@ def _rows_of(key: Any, n: int) -> tuple[Any, tuple, bool]:
 
 
 class BlockHasher:
-    """SHA-256 digests of consecutive ``block_bytes`` blocks of the bytes fed to it."""
+    """Checksums (``block_checksums``) of consecutive ``block_bytes`` blocks of the bytes
+    fed to it, in order."""
 
     def __init__(self, block_bytes: int):
         self.block = int(block_bytes)
-        self._pending = b""
-        self._out: list[bytes] = []
+        self._pending = np.zeros(0, np.uint8)
+        self._out: list[np.ndarray] = []
+        self._n = 0  # blocks done
 
     def update(self, arr: np.ndarray) -> None:
-        mv = memoryview(np.ascontiguousarray(arr)).cast("B")
-        if self._pending:
-            need = self.block - len(self._pending)
-            self._pending += bytes(mv[:need])
-            mv = mv[need:]
-            if len(self._pending) < self.block:
-                return
-            self._out.append(hashlib.sha256(self._pending).digest())
-            self._pending = b""
-        full = len(mv) // self.block * self.block
-        for i in range(0, full, self.block):
-            self._out.append(hashlib.sha256(mv[i:i + self.block]).digest())
-        self._pending = bytes(mv[full:])
+        data = np.ascontiguousarray(arr).reshape(-1).view(np.uint8)
+        if self._pending.size:
+            data = np.concatenate([self._pending, data])
+        n_full = data.size // self.block
+        if n_full:
+            self._out.append(block_checksums(data[:n_full * self.block], self.block,
+                                             np.arange(n_full), first=self._n))
+            self._n += n_full
+        self._pending = data[n_full * self.block:].copy()
 
     def digests(self) -> np.ndarray:
-        """(blocks, 32) uint8, the last block partial."""
-        out = self._out + ([hashlib.sha256(self._pending).digest()] if self._pending else [])
-        return np.frombuffer(b"".join(out), np.uint8).reshape(-1, DIGEST_BYTES).copy()
+        """(blocks,) uint64, the last block partial."""
+        out = list(self._out)
+        if self._pending.size:
+            out.append(block_checksums(self._pending, self.block, np.zeros(1, np.int64),
+                                       first=self._n))
+        return np.concatenate(out) if out else np.zeros(0, np.uint64)
 
 
 class CheckedArray:
     """A stored dataset whose blocks are checked on first read (see the module docstring).
 
-    array: the dataset (C-contiguous); digests: (ceil(nbytes / block_bytes), 32) uint8;
+    array: the dataset (C-contiguous); digests: (ceil(nbytes / block_bytes),) uint64
+    ``block_checksums``;
     name: its path in the file and path: the file, for the error message.
     """
 
@@ -85,8 +143,7 @@ class CheckedArray:
         self._bytes = array.reshape(-1).view(np.uint8)
         self._row_bytes = array.itemsize * int(np.prod(array.shape[1:], dtype=np.int64))
         n_blocks = -(-self._bytes.size // self.block)
-        digests = np.asarray(digests, np.uint8)
-        if digests.shape != (n_blocks, DIGEST_BYTES):
+        if digests.dtype != np.uint64 or digests.shape != (n_blocks,):
             raise MapError(f"integrity table of /{name} has {digests.shape[0]} digests for "
                            f"{n_blocks} blocks", where=path,
                            hint="the map is damaged; rebuild it with reloc build-map")
@@ -114,16 +171,13 @@ class CheckedArray:
             return
         todo = blocks[~seen]
         with self._lock:
-            for b in np.unique(todo):
-                if self._ok[b]:
-                    continue
-                lo = int(b) * self.block
-                got = hashlib.sha256(self._bytes[lo:lo + self.block]).digest()
-                if got != self._digests[b].tobytes():
-                    raise MapError(f"map file is damaged (block {int(b)} of /{self.name} "
-                                   f"fails its checksum)", where=self.path,
-                                   hint="rebuild it with reloc build-map")
-                self._ok[b] = True
+            todo = np.unique(todo)
+            bad = block_checksums(self._bytes, self.block, todo) != self._digests[todo]
+            if bad.any():
+                raise MapError(f"map file is damaged (block {int(todo[bad][0])} of "
+                               f"/{self.name} fails its checksum)", where=self.path,
+                               hint="rebuild it with reloc build-map")
+            self._ok[todo] = True
             self._all_ok = bool(self._ok.all())
             self._unchecked_before = None
 

@@ -41,8 +41,10 @@ Root attributes
     has them as before): depth_m (N,) and points_cam (N, 3) float32 -- the world point
     in the frame's camera (z is the depth) -- and keypoints (N, 6) float32
     ``x y size angle octave response``.
-``/integrity/<name>`` (blocks, 32) uint8: SHA-256 of every 4 KiB block of the bulk
-    dataset /features/<name> (attribute ``block_bytes`` of /integrity).
+``/integrity/<name>`` (blocks,) uint64: a checksum of every 4 KiB block of the bulk
+    dataset /features/<name> (attributes of /integrity: ``block_bytes``, ``checksum``
+    ``mul64-v1``, ``reloc.maparrays.block_checksums``: a multiply-sum of the block's
+    64-bit words, which any one flipped bit changes; compiled, several GB/s).
 ``/index`` (optional) attributes ``kind`` and ``params`` (JSON); for ivf the layout
     (``reloc.index.IVFIndex``): centroids (nlist, 32) uint8, top_centroids (ntop, 32)
     uint8 and top_assign (nlist,) int64 (the two-level quantizer; empty for a flat
@@ -62,7 +64,7 @@ reported as such -- HDF5 itself can loop forever on some damaged files. Version 
 (4096 bytes, ``RELOC-MAP 2``): ``sha256-outside-bulk``, the SHA-256 of the file
 without the bulk datasets of /features (their extents are listed in the seal), the
 size of the rest of the file. Opening checks that (the small parts: attributes,
-tables, index centroids, the block digests) and, for maps whose bulk datasets are
+tables, index centroids, the block checksums) and, for maps whose bulk datasets are
 below ``EAGER_CHECK_BYTES``, every block; otherwise each block is checked the first
 time a read touches it (``reloc.maparrays.CheckedArray``: a damaged block is a
 ``MapError`` naming the file and the dataset, never a value). Versions 1-2 (512
@@ -94,7 +96,7 @@ from reloc._version import __version__
 from reloc.camera import Camera
 from reloc.errors import CameraError, MapError
 from reloc.features import OrbConfig
-from reloc.maparrays import BlockHasher, CheckedArray, DerivedArray
+from reloc.maparrays import CHECKSUM, BlockHasher, CheckedArray, DerivedArray
 
 logger = logging.getLogger(__name__)
 
@@ -447,7 +449,7 @@ USERBLOCK_SIZE_V3 = 4096
 _SEAL_LINE_V3 = re.compile(
     rb"^RELOC-MAP 2\nsha256-outside-bulk ([0-9a-f]{64})\nsize (\d{1,20})\n"
     rb"(bulk(?: \d{1,20}\+\d{1,20})*\n)\x00*$")
-# per-block digests of the bulk datasets (format version 3): 0.8 % of their size; small
+# per-block checksums of the bulk datasets (format version 3): 0.2 % of their size; small
 # blocks, because a frame's descriptors lie scattered over the index's lists
 CHECK_BLOCK_BYTES = 4 << 10
 # a map whose bulk datasets are smaller than this has them checked whole when opened
@@ -638,6 +640,7 @@ def _write_features_v3(h5: h5py.File, data: MapData) -> None:
     feats = h5.create_group("features")
     integrity = h5.create_group("integrity")
     integrity.attrs["block_bytes"] = CHECK_BLOCK_BYTES
+    integrity.attrs["checksum"] = CHECKSUM
 
     def bulk(name: str, dtype: Any, width: int | None,
              rows: Callable[[int, int], np.ndarray]) -> None:
@@ -869,8 +872,13 @@ def _features_v3(h5: h5py.File, path: Path, mmap: bool, poses: np.ndarray,
 
     n = int(offsets[-1])
     block = int(_attr_of(h5, "integrity", "block_bytes", path))
-    if block < 1:
-        raise MapError("integrity block size is not positive", where=path)
+    if block < 8 or block % 8:
+        raise MapError(f"integrity block size {block} is not a positive multiple of 8",
+                       where=path)
+    checksum = _attr_of(h5, "integrity", "checksum", path)
+    if (checksum.decode() if isinstance(checksum, bytes) else str(checksum)) != CHECKSUM:
+        raise MapError(f"unknown block checksum {checksum!r} (this reloc knows {CHECKSUM})",
+                       where=path, hint="upgrade reloc")
     names = [k for k in _V3_FEATURES if f"features/{k}" in h5]
     compact = "keypoints" not in names
     needed = ["keypoints_undist", "points_world", "descriptors"] + (

@@ -296,3 +296,25 @@ def test_version_3_index_scan_checks_the_lists_it_reads(tmp_path, monkeypatch):
     index = load_map_index(read_map(path))
     with pytest.raises(MapError, match="block 0 of /features/descriptors fails"):
         index.search(data.features.descriptors, 4)  # every list is probed
+
+
+def test_block_checksums_compiled_numpy_and_streamed_agree_and_catch_one_bit(monkeypatch):
+    from reloc import maparrays
+
+    rng = np.random.default_rng(3)
+    data = rng.integers(0, 256, 10 * 4096 + 1000, dtype=np.uint8)  # a partial last block
+    blocks = np.arange(11)
+    sums = maparrays.block_checksums(data, 4096, blocks)
+    hasher = maparrays.BlockHasher(4096)
+    for lo in range(0, data.size, 3000):  # fed in pieces that straddle blocks
+        hasher.update(data[lo:lo + 3000])
+    np.testing.assert_array_equal(hasher.digests(), sums)
+    monkeypatch.setenv("RELOC_KERNELS", "numpy")
+    np.testing.assert_array_equal(maparrays.block_checksums(data, 4096, blocks), sums)
+    for byte in (0, 5000, 41959):
+        for bit in (0, 7):
+            flipped = data.copy()
+            flipped[byte] ^= 1 << bit
+            changed = maparrays.block_checksums(flipped, 4096, blocks) != sums
+            assert changed.tolist() == [b == byte // 4096 for b in blocks]
+    assert len(set(sums.tolist())) == 11  # the block's number is in its checksum
