@@ -2,10 +2,10 @@
 
 ``CheckedArray``: a stored dataset, read-only (a memory map of the file, or read into
 memory), whose bytes are split into ``block_bytes`` blocks with a 64-bit checksum each
-(``block_checksums``; stored in the map, and checked when the map is opened). A block is checked against
-its digest the first time a read touches it: indexing (``a[rows]``, ``a[lo:hi]``,
-``a[rows, cols]``), ``np.asarray(a)`` (all blocks), or ``check_ranges`` (the
-retrieval index, before it scans lists). A damaged block raises ``MapError`` naming
+(``block_checksums``; the table is stored in the map and checked when it is opened). A
+block is checked against its checksum the first time a read touches it: indexing
+(``a[rows]``, ``a[lo:hi]``, ``a[rows, cols]``), ``np.asarray(a)`` (all blocks), or
+``check_ranges`` (the retrieval index, before it scans lists). A damaged block raises ``MapError`` naming
 the file and the dataset, before any of its values are returned.
 
 ``DerivedArray``: rows computed on read from stored ones (depth and camera-frame
