@@ -40,13 +40,14 @@ def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
     from reloc.build import build_map, default_jobs
     from reloc.features import OrbConfig
     from reloc.index import DEFAULT_INDEX
+    from reloc.mapdb import FORMAT_VERSION
     from reloc.synth import synthesize_sequence
 
     n_total = frames + frames // (every - 1)
     seq = workdir / f"synth_{n_total}"
     orb = OrbConfig()
     tag = hashlib.sha1(json.dumps(orb.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
-    map_path = workdir / f"synth_{n_total}-{DEFAULT_INDEX}-{orb.name}-{tag}.h5"
+    map_path = workdir / f"synth_{n_total}-{DEFAULT_INDEX}-{orb.name}-{tag}-v{FORMAT_VERSION}.h5"
     if not (seq / "rgb.txt").is_file():
         t = time.perf_counter()
         synthesize_sequence(seq, n_frames=n_total, seed=0, overwrite=True)

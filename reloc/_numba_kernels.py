@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from numba.extending import intrinsic
 
 _jit = numba.njit(cache=True, nogil=True)
 
@@ -156,3 +157,58 @@ def best_reprojecting(q_idx, X, uv, R, t, fx, fy, cx, cy, n_query):  # pragma: n
             out[count] = best[k]
             count += 1
     return out
+
+
+@intrinsic
+def _ctpop(typingctx, x):  # pragma: no cover - compiled
+    """The CPU's population count of a uint64 (LLVM ctpop)."""
+    sig = numba.types.uint64(numba.types.uint64)
+
+    def codegen(context, builder, signature, args):
+        return builder.ctpop(args[0])
+
+    return sig, codegen
+
+
+@_jit
+def ivf_scan(q, codes, rows, starts, ends, k, out_d, out_r):  # pragma: no cover - compiled
+    # 4 words (256-bit descriptors) unrolled; the current k-th (distance, row) in locals
+    for i in range(q.shape[0]):
+        q0, q1, q2, q3 = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
+        n = 0
+        worst_d, worst_r = 1 << 30, 0
+        for p in range(starts.shape[1]):
+            for j in range(starts[i, p], ends[i, p]):
+                d = int(_ctpop(q0 ^ codes[j, 0]) + _ctpop(q1 ^ codes[j, 1])
+                        + _ctpop(q2 ^ codes[j, 2]) + _ctpop(q3 ^ codes[j, 3]))
+                if n == k and d > worst_d:
+                    continue
+                r = rows[j]
+                if n == k and d == worst_d and r > worst_r:
+                    continue
+                pos = n if n < k else k - 1
+                while pos > 0 and (out_d[i, pos - 1] > d
+                                   or (out_d[i, pos - 1] == d and out_r[i, pos - 1] > r)):
+                    out_d[i, pos] = out_d[i, pos - 1]
+                    out_r[i, pos] = out_r[i, pos - 1]
+                    pos -= 1
+                out_d[i, pos] = d
+                out_r[i, pos] = r
+                if n < k:
+                    n += 1
+                if n == k:
+                    worst_d, worst_r = out_d[i, k - 1], out_r[i, k - 1]
+
+
+@_jit
+def block_checksums(words, pos, ids, keys, mults, out):  # pragma: no cover - compiled
+    w = keys.shape[0]
+    for t in range(pos.shape[0]):
+        h = np.uint64(ids[t] + 1) * np.uint64(0x9E3779B97F4A7C15)
+        base = pos[t] * w
+        for i in range(w):
+            h += (words[base + i] ^ keys[i]) * mults[i]
+        h ^= h >> np.uint64(29)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(32)
+        out[t] = h

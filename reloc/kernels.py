@@ -1,4 +1,5 @@
-"""Compiled inner loops of the verification, when numba is installed (``reloc[fast]``).
+"""Compiled inner loops of the verification and the retrieval scan, when numba is
+installed (``reloc[fast]``).
 
 Each kernel has a numpy twin in the module that uses it and gives the same answers
 (tested against it): the search by projection (projection, visibility and the two
@@ -92,3 +93,28 @@ def best_reprojecting(q_idx: np.ndarray, points_world: np.ndarray, points_px: np
         np.ascontiguousarray(points_px, np.float64), np.asarray(R_cam_world, np.float64),
         np.asarray(t_cam_world, np.float64).reshape(3), float(K[0, 0]), float(K[1, 1]),
         float(K[0, 2]), float(K[1, 2]), len(points_px))
+
+
+def ivf_scan(q: np.ndarray, codes: np.ndarray, rows: np.ndarray, starts: np.ndarray,
+             ends: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest codes of each query among codes[starts[i, p]:ends[i, p]] over p, by
+    Hamming distance, ties by the lower row: q (M, W) and codes (N, W) uint64 words,
+    rows (N,) the feature row of each code, starts / ends (M, P) int64. Returns
+    (distances (M, k) int32, rows (M, k) int64), sorted by (distance, row); -1 rows
+    (distance 257) where fewer than k were scanned. Twin: ``reloc.index._scan_numpy``."""
+    m = len(q)
+    out_d = np.full((m, k), 257, np.int32)
+    out_r = np.full((m, k), -1, np.int64)
+    _compiled().ivf_scan(q, codes, rows, starts, ends, int(k), out_d, out_r)
+    return out_d, out_r
+
+
+def block_checksums(words: np.ndarray, pos: np.ndarray, ids: np.ndarray, keys: np.ndarray,
+                    mults: np.ndarray) -> np.ndarray:
+    """``reloc.maparrays`` block checksums (twin: its ``_sums_numpy``): of the blocks of
+    W = len(keys) words starting at words[pos[t] * W], numbered ids[t]; words (n * W,)
+    uint64, pos / ids (B,) int64, keys / mults (W,) uint64 -> (B,) uint64."""
+    out = np.empty(len(pos), np.uint64)
+    _compiled().block_checksums(words, np.ascontiguousarray(pos, np.int64),
+                                np.ascontiguousarray(ids, np.int64), keys, mults, out)
+    return out
