@@ -80,9 +80,10 @@ def map_specs(data: Path, protocols: list[str]) -> list[dict[str, Any]]:
 def ensure_map(spec: dict[str, Any], data: Path, workdir: Path, orb) -> Path:
     """Build (or reuse from an earlier run with the same settings) the map of a spec."""
     from reloc.build import build_map
+    from reloc.mapdb import FORMAT_VERSION
 
-    key = json.dumps({"seq": spec["sequence"], "build": spec["build"], "orb": orb.to_dict()},
-                     sort_keys=True, default=str)
+    key = json.dumps({"seq": spec["sequence"], "build": spec["build"], "orb": orb.to_dict(),
+                      "format": FORMAT_VERSION}, sort_keys=True, default=str)
     tag = hashlib.sha1(key.encode()).hexdigest()[:10]
     path = workdir / f"{spec['protocol']}-{spec['sequence']}-{spec['phase']}-{tag}.h5"
     if not path.is_file():

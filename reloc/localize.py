@@ -480,9 +480,13 @@ class Localizer:
     def hypothesis_matches(self, cand: Candidate) -> Candidate:
         """The candidate's matches that may form a pose hypothesis: those with a 3D point
         measured within ``hypothesis_max_depth_m`` (farther depth is too noisy)."""
-        # (looked up per candidate: a map-wide mask would read every point at load)
-        depth = self.data.features.depth_m[cand.map_rows]
-        return cand.subset(depth <= self.config.hypothesis_max_depth_m)  # NaN is False
+        # (looked up per candidate: a map-wide mask would read every point at load); the
+        # depth along the candidate camera's optical axis
+        X = np.asarray(self.data.features.points_world[cand.map_rows], np.float64)
+        pose = np.asarray(self.data.frames.t_world_cam[cand.frame], np.float64)
+        with np.errstate(invalid="ignore"):
+            depth = (X - pose[:3]) @ localmap.optical_axes(pose[None])[0]
+            return cand.subset(depth <= self.config.hypothesis_max_depth_m)  # NaN is False
 
     def verify(self, feats: QueryFeatures, cand: Candidate, near: Candidate,
                known: list[LocalMapResult] = ()) -> _Verified | None:

@@ -96,14 +96,14 @@ def local_frames(data: MapData, t_world_cam: np.ndarray, anchor: int, *, max_fra
     R_cw, _ = cam_from_world(t_world_cam)
     centre_q = np.asarray(t_world_cam, np.float64)[:3]
     dist = np.linalg.norm(poses[:, :3] - centre_q, axis=1)
-    angle = np.degrees(np.arccos(np.clip(_optical_axes(poses) @ R_cw[2], -1.0, 1.0)))
+    angle = np.degrees(np.arccos(np.clip(optical_axes(poses) @ R_cw[2], -1.0, 1.0)))
     near = np.flatnonzero((dist <= max_distance_m) & (angle <= max_angle_deg)
                           & (np.arange(len(poses)) != anchor))
     order = near[np.argsort(dist[near] / 0.1 + angle[near] / 10.0, kind="stable")]
     return np.concatenate([[int(anchor)], order[:max_frames - 1]]).astype(np.int64)
 
 
-def _optical_axes(poses: np.ndarray) -> np.ndarray:
+def optical_axes(poses: np.ndarray) -> np.ndarray:
     """(F, 3) world direction of each camera's z axis, from (F, 7) TUM poses."""
     q = poses[:, 3:7] / np.linalg.norm(poses[:, 3:7], axis=1, keepdims=True)
     x, y, z, w = q.T
@@ -111,13 +111,16 @@ def _optical_axes(poses: np.ndarray) -> np.ndarray:
     return np.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)], axis=1)
 
 
-def _frame_rows(data: MapData, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Feature rows of ``frames`` that have a 3D point, and the frame of each."""
+def _frame_rows(data: MapData, frames: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Feature rows of ``frames`` that have a 3D point, the position in ``frames`` of the
+    frame of each, and the points (R, 3) float64 (world)."""
     off = data.feature_offsets
     rows = np.concatenate([np.arange(off[f], off[f + 1]) for f in frames])
-    owner = np.repeat(frames, [off[f + 1] - off[f] for f in frames])
-    ok = np.isfinite(data.features.depth_m[rows])
-    return rows[ok], owner[ok]
+    owner = np.repeat(np.arange(len(frames)), [off[f + 1] - off[f] for f in frames])
+    X = np.asarray(data.features.points_world[rows], np.float64)
+    ok = np.isfinite(X[:, 2])
+    return rows[ok], owner[ok], X[ok]
 
 
 class ProjectionSearch:
@@ -135,17 +138,19 @@ class ProjectionSearch:
         self.query, self.K, self.image_size = query, K, image_size
         self.scale_factor = float(data.orb_config.scale_factor)
         self.n_levels = int(data.orb_config.n_levels)
-        self.rows, owner = _frame_rows(data, frames) if len(frames) else (_EMPTY, _EMPTY)
+        self.rows, owner, self.X = (_frame_rows(data, frames) if len(frames)
+                                    else (_EMPTY, _EMPTY, np.zeros((0, 3))))
         feats = data.features
-        self.X = np.asarray(feats.points_world[self.rows], np.float64)
-        # the direction each point was mapped from, and its level and depth there
-        dm = self.X - np.asarray(data.frames.t_world_cam, np.float64)[owner, :3]
+        # the direction each point was mapped from, and its level and depth there (along
+        # the mapped camera's optical axis)
+        poses = np.asarray(data.frames.t_world_cam, np.float64)[np.asarray(frames, np.int64)]
+        dm = self.X - poses[owner, :3]
+        axis = optical_axes(poses)[owner]
         with np.errstate(divide="ignore", invalid="ignore"):
             self.dir_m = dm / np.linalg.norm(dm, axis=1, keepdims=True)
-        kp = feats.keypoints[self.rows]
-        self.level_m = kp[:, 4].astype(np.float64)
-        self.angle_m = kp[:, 3].astype(np.float64)
-        self.log_depth_m = np.log(np.asarray(feats.depth_m[self.rows], np.float64))
+            self.log_depth_m = np.log((dm * axis).sum(axis=1))
+        level, self.angle_m = feats.octave_angle(self.rows)
+        self.level_m = level.astype(np.float64)
         self.descriptors = np.ascontiguousarray(feats.descriptors[self.rows])
         self.descriptors64 = self.descriptors.view(np.uint64)  # (M, 4) for the kernel
         self.table = query.band_table

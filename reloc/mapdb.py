@@ -169,9 +169,20 @@ class Features:
     depth_m: np.ndarray
     points_cam: np.ndarray
     points_world: np.ndarray
+    # format 3: the stored keypoint columns {"octave", "angle_deg"} (see octave_angle)
+    columns: dict[str, Any] | None = field(default=None, compare=False, repr=False)
 
     def __len__(self) -> int:
         return len(self.descriptors)
+
+    def octave_angle(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pyramid level (R,) int64 and orientation (R,) float64 degrees of feature rows
+        (from the stored columns of a format-3 map, without making whole keypoints)."""
+        if self.columns is not None:
+            return (np.asarray(self.columns["octave"][rows], np.int64),
+                    np.asarray(self.columns["angle_deg"][rows], np.float64))
+        kp = self.keypoints[rows]
+        return kp[:, 4].astype(np.int64), kp[:, 3].astype(np.float64)
 
     def count_with_depth(self) -> int:
         """Rows with a 3D point (a finite depth), counted a chunk at a time."""
@@ -943,7 +954,9 @@ def _features_v3(h5: h5py.File, path: Path, mmap: bool, poses: np.ndarray,
     feats = Features(
         keypoints=kp, keypoints_undist=stored["keypoints_undist"], descriptors=desc,
         depth_m=DerivedArray(depth_m, n, (), np.float32),
-        points_cam=DerivedArray(points_cam, n, (3,), np.float32), points_world=pw)
+        points_cam=DerivedArray(points_cam, n, (3,), np.float32), points_world=pw,
+        columns={"octave": stored["octave"], "angle_deg": stored["angle_deg"]} if compact
+        else None)
     arrays = None
     if load_index and "index/list_offsets" in h5:
         if "descriptor_row" not in stored:
