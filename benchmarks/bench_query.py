@@ -7,6 +7,8 @@ out, so 1100 synthesized frames give a 1000-frame map of ~1000 ORB features each
 held-out frames in the same run (exact on the first ``--exact-queries`` only: it costs
 seconds per query); each query is timed end to end (ORB extraction, retrieval,
 matching, verification, PnP) after a warm-up, and the ratio of the medians is printed.
+The default and the numpy baseline take turns in blocks of ``BLOCK`` queries (exact and
+index on its few queries, query by query).
 Map load time (``read_map`` + index deserialization) is measured too.
 
     python -m benchmarks.bench_query [--frames 1000] [--workdir benchmarks/.cache]
@@ -60,6 +62,7 @@ def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
 
 
 STAGES = ("extract", "retrieve", "match", "verify", "pose")
+BLOCK = 10  # queries in a row per variant (``run_queries``)
 
 
 @contextlib.contextmanager
@@ -80,10 +83,12 @@ def kernels_mode(mode: str | None):
 
 
 def run_queries(variants: dict, data, rows, warmup: int = 1,
-                wrong_place_m: float = float("inf")) -> dict[str, dict]:
+                wrong_place_m: float = float("inf"), block: int = 1) -> dict[str, dict]:
     """Localize the held-out frames ``rows`` end to end with each variant, name ->
     (localizer, kernels mode or None), after ``warmup`` untimed queries each. The
-    variants take turns query by query, so that the machine's load drifts alike for all.
+    variants take turns, ``block`` queries at a time, so that the machine's load drifts
+    alike for all (blocks longer than one query keep a variant's caches its own: a query
+    right after one of a slow baseline finds them cold, which a user never sees).
 
     A pose more than ``wrong_place_m`` from the ground truth counts as ``wrong_place``
     (localized, but elsewhere) and stays out of the error medians.
@@ -99,23 +104,24 @@ def run_queries(variants: dict, data, rows, warmup: int = 1,
         with kernels_mode(mode):
             for img in images[:warmup]:
                 localizer.localize(QueryInput(img))
-    for i, img in zip(rows, images, strict=True):
-        gt = data.heldout.t_world_cam[i]
+    for lo in range(0, len(rows), block):
         for name, (localizer, mode) in variants.items():
             a = acc[name]
-            with kernels_mode(mode):
-                t = time.perf_counter()
-                r = localizer.localize(QueryInput(img, gt_t_world_cam=gt))
-                a["total"].append((time.perf_counter() - t) * 1e3)
-            for k in STAGES:
-                a["stages"][k].append(r.timings_ms[k])
-            if r.localized:
-                a["n_loc"] += 1
-                if r.gt["trans_err_m"] > wrong_place_m:
-                    a["wrong"] += 1
-                else:
-                    a["te"].append(r.gt["trans_err_m"])
-                    a["re"].append(r.gt["rot_err_deg"])
+            for i, img in zip(rows[lo:lo + block], images[lo:lo + block], strict=True):
+                gt = data.heldout.t_world_cam[i]
+                with kernels_mode(mode):
+                    t = time.perf_counter()
+                    r = localizer.localize(QueryInput(img, gt_t_world_cam=gt))
+                    a["total"].append((time.perf_counter() - t) * 1e3)
+                for k in STAGES:
+                    a["stages"][k].append(r.timings_ms[k])
+                if r.localized:
+                    a["n_loc"] += 1
+                    if r.gt["trans_err_m"] > wrong_place_m:
+                        a["wrong"] += 1
+                    else:
+                        a["te"].append(r.gt["trans_err_m"])
+                        a["re"].append(r.gt["rot_err_deg"])
     return {name: {"n": len(images), "localized": a["n_loc"], "wrong_place": a["wrong"],
                    "median_ms": median(a["total"]), "p95_ms": percentile(a["total"], 95),
                    "stage_median_ms": {k: median(v) for k, v in a["stages"].items()},
@@ -149,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     n_q = len(data.heldout)
     default_name = "index" + ("" if kernels.enabled() else " (numba missing)")
     variants = {default_name: (fast, None), "index, numpy, 1 thread": (plain, "numpy")}
-    res = run_queries(variants, data, range(n_q))
+    res = run_queries(variants, data, range(n_q), block=BLOCK)
     res_fast = res[default_name]
     few = range(min(args.exact_queries, n_q))
     res_few = run_queries({"exact": (exact, None), "index": (fast, None)}, data, few)
