@@ -87,8 +87,8 @@ def run_queries(variants: dict, data, rows, warmup: int = 1,
     """Localize the held-out frames ``rows`` end to end with each variant, name ->
     (localizer, kernels mode or None), after ``warmup`` untimed queries each. The
     variants take turns, ``block`` queries at a time, so that the machine's load drifts
-    alike for all (blocks longer than one query keep a variant's caches its own: a query
-    right after one of a slow baseline finds them cold, which a user never sees).
+    alike for all (with blocks longer than one query a variant's queries follow each
+    other, as a user's do).
 
     A pose more than ``wrong_place_m`` from the ground truth counts as ``wrong_place``
     (localized, but elsewhere) and stays out of the error medians.
