@@ -212,3 +212,75 @@ def block_checksums(words, pos, ids, keys, mults, out):  # pragma: no cover - co
         h *= np.uint64(0xBF58476D1CE4E5B9)
         h ^= h >> np.uint64(32)
         out[t] = h
+
+
+# FAST's circle of 16 pixels around a corner (x, y offsets), in order around it
+_RING_X = np.array([0, 1, 2, 3, 3, 3, 2, 1, 0, -1, -2, -3, -3, -3, -2, -1], np.int64)
+_RING_Y = np.array([3, 3, 2, 1, 0, -1, -2, -3, -3, -3, -2, -1, 0, 1, 2, 3], np.int64)
+
+
+@_jit
+def fast_scores(img, xs, ys, out):  # pragma: no cover - compiled
+    # per corner: the largest, over the 16 arcs of 9 circle pixels, of the smallest
+    # |centre - pixel| on one side (all darker or all brighter), minus 1
+    d = np.empty(25, np.int64)
+    for i in range(xs.shape[0]):
+        x, y = xs[i], ys[i]
+        v = np.int64(img[y, x])
+        for k in range(16):
+            d[k] = v - np.int64(img[y + _RING_Y[k], x + _RING_X[k]])
+        for k in range(9):
+            d[16 + k] = d[k]
+        best = np.int64(-1 << 20)
+        for k in range(16):
+            lo = d[k]
+            hi = d[k]
+            for j in range(k + 1, k + 9):
+                lo = min(lo, d[j])
+                hi = max(hi, d[j])
+            best = max(best, lo, -hi)
+        out[i] = best - 1
+
+
+@_jit
+def spread_pick(xs, ys, score, n, cell, nx, ny):  # pragma: no cover - compiled
+    # reloc.features._spread: cells by float32 division as numpy does, ranks within a
+    # cell by score (stable), then (rank, score) over all cells (stable)
+    m = xs.shape[0]
+    cid = np.empty(m, np.int64)
+    weak = np.empty(m, np.int64)
+    for i in range(m):
+        cy = min(np.int64(ys[i] / cell), ny - 1)
+        cx = min(np.int64(xs[i] / cell), nx - 1)
+        cid[i] = cy * nx + cx
+        weak[i] = 255 - np.int64(min(max(score[i], np.float32(0)), np.float32(255)))
+    order = np.argsort(cid * 256 + weak, kind="mergesort")
+    key = np.empty(m, np.int64)
+    rank = 0
+    for t in range(m):
+        i = order[t]
+        if t > 0 and cid[i] != cid[order[t - 1]]:
+            rank = 0
+        key[t] = rank * 256 + weak[i]
+        rank += 1
+    second = np.argsort(key, kind="mergesort")[:n]
+    pick = np.empty(second.shape[0], np.int64)
+    for t in range(second.shape[0]):
+        pick[t] = order[second[t]]
+    return np.sort(pick)
+
+
+@_jit
+def ic_moments(level, xs, ys, du, dv, out):  # pragma: no cover - compiled
+    # intensity-centroid moments (m10, m01) over the disc, summed row by row
+    for i in range(xs.shape[0]):
+        x = np.int64(np.rint(xs[i]))
+        y = np.int64(np.rint(ys[i]))
+        m10 = np.int64(0)
+        m01 = np.int64(0)
+        for t in range(du.shape[0]):
+            p = np.int64(level[y + dv[t], x + du[t]])
+            m10 += p * du[t]
+            m01 += p * dv[t]
+        out[i, 0] = np.float32(m10)
+        out[i, 1] = np.float32(m01)

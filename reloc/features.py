@@ -22,15 +22,15 @@ Two detectors (``OrbConfig.detector``), both with OpenCV's rBRIEF descriptors:
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 
+from reloc import kernels
 from reloc.workers import background, in_worker_thread
 
 T = TypeVar("T")
@@ -163,9 +163,10 @@ def extract_overlapped(image: np.ndarray, config: OrbConfig,
     """``extract(threads=2)`` of a ``grid`` config that also runs ``then(descriptors)``
     on the features as soon as they are computed (e.g. their index search, so that it
     overlaps the rest of the extraction): the coarse levels' in the worker thread that
-    extracts them, the fine levels' in chunks of ``THEN_CHUNK`` rows, taken by the
-    calling thread and, once it is done with the coarse half, by the worker too (the
-    fine half is the larger one; ``then`` must treat rows independently).
+    extracts them, the fine levels' in chunks of ``THEN_CHUNK`` rows, published level by
+    level as the calling thread describes them and taken by it, once it is done
+    extracting, and by the worker, once it is done with the coarse half (the fine half
+    is the larger one; ``then`` must treat rows independently).
 
     Returns keypoints, descriptors (as ``extract``: fine levels first), the number of
     fine-level rows (the coarse ones follow) and ``then``'s results in row order (fine
@@ -181,17 +182,15 @@ def extract_overlapped(image: np.ndarray, config: OrbConfig,
         arr, desc = _grid_features(gray, config, coarse_levels)
         after = [then(desc)] if then is not None and len(desc) else []
         if help_after:
-            fine.ready.wait()
-            fine.work()
+            fine.work(until_closed=True)
         return arr, desc, after
 
     job = background(coarse)
     try:
-        fine_arr, fine_desc = _grid_features(gray, config, range(coarse_levels.start))
-    except BaseException:
-        fine.publish(None)
-        raise
-    fine.publish(fine_desc)
+        fine_arr, fine_desc = _grid_features(gray, config, range(coarse_levels.start),
+                                             on_level=fine.publish)
+    finally:
+        fine.close()
     fine.work()
     arr, desc, after = job.result()
     return (np.concatenate([fine_arr, arr]), np.concatenate([fine_desc, desc]),
@@ -202,31 +201,47 @@ THEN_CHUNK = 96  # extract_overlapped: rows of the fine half per ``then`` call
 
 
 class _SharedChunks:
-    """``then`` over chunks of rows published once, by whichever threads call ``work``."""
+    """``then`` over chunks of the rows of the pyramid levels published one by one, by
+    whichever threads call ``work``; the results in row order (finest level first)."""
 
     def __init__(self, then: Callable[[np.ndarray], Any] | None):
-        self.then, self.ready = then, threading.Event()
-        self._rows: np.ndarray | None = None
-        self._bounds: list[tuple[int, int]] = []
-        self._out: dict[int, Any] = {}
-        self._next = itertools.count()  # next(): atomic under the GIL
+        self.then = then
+        self._cond = threading.Condition()
+        self._todo: list[tuple[int, int, np.ndarray]] = []  # (level, chunk, rows)
+        self._taken = 0
+        self._closed = False
+        self._out: dict[tuple[int, int], Any] = {}
 
-    def publish(self, rows: np.ndarray | None) -> None:
-        if rows is not None and self.then is not None and len(rows):
-            self._rows = rows
-            self._bounds = [(lo, min(lo + THEN_CHUNK, len(rows)))
-                            for lo in range(0, len(rows), THEN_CHUNK)]
-        self.ready.set()
+    def publish(self, level: int, rows: np.ndarray) -> None:
+        if self.then is None or not len(rows):
+            return
+        with self._cond:
+            self._todo += [(level, i, rows[lo:lo + THEN_CHUNK])
+                           for i, lo in enumerate(range(0, len(rows), THEN_CHUNK))]
+            self._cond.notify_all()
 
-    def work(self) -> None:
-        assert self.then is not None or not self._bounds
-        while (i := next(self._next)) < len(self._bounds):
-            lo, hi = self._bounds[i]
-            self._out[i] = self.then(self._rows[lo:hi])
+    def close(self) -> None:
+        """No more levels (also when extracting failed): waiting workers return."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def work(self, until_closed: bool = False) -> None:
+        """Take chunks until none is left (``until_closed``: and none will come)."""
+        while True:
+            with self._cond:
+                while until_closed and self._taken == len(self._todo) and not self._closed:
+                    self._cond.wait()
+                if self._taken == len(self._todo):
+                    return
+                level, i, rows = self._todo[self._taken]
+                self._taken += 1
+            assert self.then is not None
+            self._out[level, i] = self.then(rows)
 
     def results(self) -> list[Any]:
         """The chunks' results in row order (every chunk is done: its taker finished)."""
-        return [self._out[i] for i in range(len(self._bounds))]
+        return [self._out[key] for key in sorted(self._out)]
 
 
 def _keypoint_array(kps: Any) -> np.ndarray:
@@ -236,23 +251,62 @@ def _keypoint_array(kps: Any) -> np.ndarray:
 
 
 FINE_LEVELS = 3  # threads=2: levels 0..FINE_LEVELS-1 in the calling thread, the coarser
-# ones (and the descriptors' full pyramid, which cv2.ORB.compute builds) in a worker
+# ones in a worker
 
 
-def _grid_features(gray: np.ndarray, config: OrbConfig, levels: range
+class _DescriptorPyramid:
+    """The images ``cv2.ORB`` computes its descriptors on: each level resized from the
+    one before (``INTER_LINEAR_EXACT``, sizes rounded as ORB does), built as far as asked.
+    (The grid detector finds its corners on levels resized from the source itself, as
+    it always has; describing each level alone on these images gives the very
+    descriptors of one ``cv2.ORB.compute`` over all levels, tested.)"""
+
+    def __init__(self, gray: np.ndarray, scale_factor: float):
+        self._levels = [gray]
+        self._scale_factor = scale_factor
+
+    def level(self, lev: int) -> np.ndarray:
+        h0, w0 = self._levels[0].shape[:2]
+        while len(self._levels) <= lev:
+            s = np.float32(1.0) / np.float32(self._scale_factor ** len(self._levels))
+            size = (int(np.rint(np.float32(w0) * s)), int(np.rint(np.float32(h0) * s)))
+            self._levels.append(cv2.resize(self._levels[-1], size,
+                                           interpolation=cv2.INTER_LINEAR_EXACT))
+        return self._levels[lev]
+
+
+def _describer(config: OrbConfig) -> cv2.ORB:
+    """A one-level ORB with the config's patch, for the descriptors of one level."""
+    return _per_thread(("one level", config), lambda: dataclasses.replace(
+        config, n_levels=1, first_level=0).create())
+
+
+def _grid_features(gray: np.ndarray, config: OrbConfig, levels: range,
+                   on_level: Callable[[int, np.ndarray], None] | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """The ``grid`` keypoints (N, 6) of ``levels`` and their descriptors (N, 32)
-    (``cv2.ORB.compute``; a level's descriptors do not depend on the other levels'
-    keypoints)."""
-    kps, arr = _grid_keypoints(gray, config, levels)
-    if not kps:
+    """The ``grid`` keypoints (N, 6) of ``levels`` (finest first) and their descriptors
+    (N, 32), described level by level (``_DescriptorPyramid``); ``on_level(level,
+    descriptors)`` is called as each level's are ready (coarse to fine)."""
+    pyramid = _DescriptorPyramid(gray, config.scale_factor)
+    rows: list[np.ndarray] = []
+    descs: list[np.ndarray] = []
+    for lev, pts, arr in _grid_levels(gray, config, levels):
+        kps = cv2.KeyPoint_convert(pts, float(config.patch_size), 0.0, 0)
+        for k, a in zip(kps, arr[:, 3].tolist(), strict=True):
+            k.angle = a
+        out, desc = _describer(config).compute(pyramid.level(lev), kps)
+        if desc is None or len(out) == 0:
+            continue
+        if len(out) != len(arr):  # (compute drops none inside the border; if it ever does)
+            kept = {(k.pt[0], k.pt[1]) for k in out}
+            arr = arr[[(float(x), float(y)) in kept for x, y in pts.tolist()]]
+        desc = np.ascontiguousarray(desc, dtype=np.uint8)
+        if on_level is not None:
+            on_level(lev, desc)
+        rows[:0], descs[:0] = [arr], [desc]
+    if not rows:
         return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
-    out, desc = _detector(config).compute(gray, kps)
-    if desc is None or len(out) == 0:
-        return np.zeros((0, 6), np.float32), np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
-    if len(out) != len(arr):  # (compute drops none inside the border; if it ever does)
-        arr = _keypoint_array(out)
-    return arr, np.ascontiguousarray(desc, dtype=np.uint8)
+    return np.concatenate(rows), np.concatenate(descs)
 
 
 def level_shares(config: OrbConfig) -> np.ndarray:
@@ -271,8 +325,10 @@ def _fast(level: np.ndarray, threshold: int) -> tuple[np.ndarray, np.ndarray]:
     kps = _fast_detector(threshold).detect(level, None)
     if not kps:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
-    return (np.asarray(cv2.KeyPoint_convert(kps), np.float32).reshape(-1, 2),
-            np.array([k.response for k in kps], np.float32))
+    pts = np.asarray(cv2.KeyPoint_convert(kps), np.float32).reshape(-1, 2)
+    if kernels.enabled():  # the same scores, from the image (no Python object per corner)
+        return pts, kernels.fast_scores(level, pts)
+    return pts, np.array([k.response for k in kps], np.float32)
 
 
 def _fast_detector(threshold: int) -> cv2.FastFeatureDetector:
@@ -287,9 +343,11 @@ def _spread(pts: np.ndarray, score: np.ndarray, n: int, width: int, height: int)
     if len(pts) <= n:
         return np.arange(len(pts))
     cell = max(4.0, float(np.sqrt(width * height / max(n, 1))))
-    nx = int(np.ceil(width / cell))
-    cid = (np.minimum((pts[:, 1] / cell).astype(np.int64), int(np.ceil(height / cell)) - 1)
-           * nx + np.minimum((pts[:, 0] / cell).astype(np.int64), nx - 1))
+    nx, ny = int(np.ceil(width / cell)), int(np.ceil(height / cell))
+    if kernels.enabled():
+        return kernels.spread_pick(pts, score, n, cell, nx, ny)
+    cid = (np.minimum((pts[:, 1] / cell).astype(np.int64), ny - 1) * nx
+           + np.minimum((pts[:, 0] / cell).astype(np.int64), nx - 1))
     weak = 255 - np.clip(score, 0, 255).astype(np.int64)
     order = np.argsort(cid * 256 + weak, kind="stable")
     counts = np.bincount(cid[order])
@@ -303,11 +361,11 @@ _CIRCLE: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 def _circle(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Offsets (u, v) of the pixels of a disc and its flat index mask."""
+    """Offsets (u, v) int64 of the pixels of a disc and its flat index mask."""
     if radius not in _CIRCLE:
         v, u = np.mgrid[-radius:radius + 1, -radius:radius + 1]
         inside = u * u + v * v <= radius * radius + radius  # OpenCV's umax disc
-        _CIRCLE[radius] = (u[inside].astype(np.float64), v[inside].astype(np.float64),
+        _CIRCLE[radius] = (u[inside].astype(np.int64), v[inside].astype(np.int64),
                            np.flatnonzero(inside.ravel()))
     return _CIRCLE[radius]
 
@@ -316,13 +374,16 @@ def _ic_angles(level: np.ndarray, pts: np.ndarray, radius: int) -> np.ndarray:
     """Orientation (degrees, [0, 360)) of corners by the intensity centroid of a disc
     (OpenCV's ICAngle); the corners must lie ``radius`` pixels inside the image."""
     u, v, flat = _circle(radius)
-    # (corners lie at least ``radius`` pixels inside the level: no padding needed)
-    windows = np.lib.stride_tricks.sliding_window_view(level, (2 * radius + 1,) * 2)
-    xi = np.rint(pts[:, 0]).astype(np.int64) - radius
-    yi = np.rint(pts[:, 1]).astype(np.int64) - radius
-    patches = windows[yi, xi].reshape(len(pts), -1)[:, flat].astype(np.float32)
-    uv = np.stack([u, v], axis=1).astype(np.float32)
-    m = patches @ uv
+    if kernels.enabled():
+        m = kernels.ic_moments(level, pts, u, v)
+    else:
+        # (corners lie at least ``radius`` pixels inside the level: no padding needed)
+        windows = np.lib.stride_tricks.sliding_window_view(level, (2 * radius + 1,) * 2)
+        xi = np.rint(pts[:, 0]).astype(np.int64) - radius
+        yi = np.rint(pts[:, 1]).astype(np.int64) - radius
+        patches = windows[yi, xi].reshape(len(pts), -1)[:, flat].astype(np.float32)
+        m = patches @ np.stack([u, v], axis=1).astype(np.float32)
+    # (the moments are integers, exact in float32 whichever way they are summed)
     return np.mod(np.degrees(np.arctan2(m[:, 1], m[:, 0])), 360.0)
 
 
@@ -375,18 +436,16 @@ def _level_corners(inner: np.ndarray, config: OrbConfig, strong_first: bool
 STRONG_FIRST_HOLES = 0.1  # a coarser level with fewer empty cells: strong pass first
 
 
-def _grid_keypoints(gray: np.ndarray, config: OrbConfig, levels: range | None = None
-                    ) -> tuple[list[cv2.KeyPoint], np.ndarray]:
-    """The ``grid`` detector's keypoints (level-0 coordinates, octave = level) of
-    ``levels`` (default all), finest level first, as cv2.KeyPoint objects and as (N, 6)
-    ``KEYPOINT_COLUMNS``. Levels are processed coarse to fine, each choosing its FAST
+def _grid_levels(gray: np.ndarray, config: OrbConfig, levels: range | None = None
+                 ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """The ``grid`` detector's keypoints of ``levels`` (default all), level by level,
+    coarse to fine: (level, corners (n, 2) float32 in the level's pixels, (n, 6)
+    ``KEYPOINT_COLUMNS`` in level-0 pixels, octave = level). Each level chooses its FAST
     strategy by how many cells of the coarser level had no strong corner (the texture
     is alike across scales; the strategy changes the cost, not the corners)."""
     h0, w0 = gray.shape[:2]
     border = max(config.edge_threshold, config.patch_size // 2 + 1)
     shares = level_shares(config)
-    out: list[cv2.KeyPoint] = []
-    rows: list[np.ndarray] = []
     holes = 1.0
     for lev in reversed(range(config.n_levels) if levels is None else levels):
         scale = config.scale_factor ** lev
@@ -410,13 +469,18 @@ def _grid_keypoints(gray: np.ndarray, config: OrbConfig, levels: range | None = 
         pick = _spread(pts, score, int(shares[lev]), w, h)
         pts, score = pts[pick], score[pick]
         angles = _ic_angles(level, pts, config.patch_size // 2)
-        xy = pts * np.float32(scale)
-        kps = cv2.KeyPoint_convert(xy, config.patch_size * scale, 0.0, lev)
-        for k, a, r in zip(kps, angles.tolist(), score.tolist(), strict=True):
-            k.angle = a
-            k.response = r
-        out[:0] = kps  # finest level first, as OpenCV orders them
-        n = len(kps)
-        rows[:0] = [np.column_stack([xy, np.full(n, config.patch_size * scale), angles,
-                                     np.full(n, lev), score]).astype(np.float32)]
-    return out, (np.concatenate(rows) if rows else np.zeros((0, 6), np.float32))
+        n = len(pts)
+        yield lev, pts, np.column_stack([pts * np.float32(scale),
+                                         np.full(n, config.patch_size * scale), angles,
+                                         np.full(n, lev), score]).astype(np.float32)
+
+
+def _grid_keypoints(gray: np.ndarray, config: OrbConfig, levels: range | None = None
+                    ) -> tuple[list[cv2.KeyPoint], np.ndarray]:
+    """``_grid_levels`` finest level first, as cv2.KeyPoint objects (level-0 pixels, as
+    ``cv2.ORB.compute`` over all levels takes them) and as (N, 6) ``KEYPOINT_COLUMNS``."""
+    parts = [arr for _, _, arr in _grid_levels(gray, config, levels)][::-1]
+    arr = np.concatenate(parts) if parts else np.zeros((0, 6), np.float32)
+    kps = [cv2.KeyPoint(float(x), float(y), float(size), float(angle), float(response),
+                        int(octave)) for x, y, size, angle, octave, response in arr.tolist()]
+    return kps, arr

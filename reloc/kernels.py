@@ -118,3 +118,37 @@ def block_checksums(words: np.ndarray, pos: np.ndarray, ids: np.ndarray, keys: n
     _compiled().block_checksums(words, np.ascontiguousarray(pos, np.int64),
                                 np.ascontiguousarray(ids, np.int64), keys, mults, out)
     return out
+
+
+def fast_scores(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """OpenCV's FAST score (``cv2.KeyPoint.response``) of corners pts (N, 2) (integer
+    positions as float, at least 3 pixels inside the uint8 image img): the largest, over
+    the arcs of 9 contiguous pixels of the 16-pixel circle, of the smallest difference
+    to the centre on one side, minus 1. (N,) float32. Twin: the detector's own scores
+    (``reloc.features._fast``)."""
+    xy = np.asarray(pts, np.int64).reshape(-1, 2)
+    out = np.empty(len(xy), np.int64)
+    _compiled().fast_scores(img, np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+                            out)
+    return out.astype(np.float32)
+
+
+def spread_pick(pts: np.ndarray, score: np.ndarray, n: int, cell: float, nx: int, ny: int
+                ) -> np.ndarray:
+    """``reloc.features._spread``'s choice (its numpy twin) for more than n corners pts
+    (M, 2) float32 with scores (M,) float32, on a grid of ny x nx cells of ``cell``
+    pixels: the sorted indices of the n chosen."""
+    return _compiled().spread_pick(
+        np.ascontiguousarray(pts[:, 0], np.float32), np.ascontiguousarray(pts[:, 1], np.float32),
+        np.ascontiguousarray(score, np.float32), int(n), np.float32(cell), int(nx), int(ny))
+
+
+def ic_moments(level: np.ndarray, pts: np.ndarray, du: np.ndarray, dv: np.ndarray
+               ) -> np.ndarray:
+    """The intensity-centroid moments (m10, m01) (N, 2) float32 (integers, exact) of
+    corners pts (N, 2) over the disc of pixel offsets (du, dv) int64 of the uint8 image
+    ``level`` (``reloc.features._ic_angles``, whose numpy twin sums them by a product)."""
+    out = np.empty((len(pts), 2), np.float32)
+    _compiled().ic_moments(level, np.ascontiguousarray(pts[:, 0], np.float32),
+                           np.ascontiguousarray(pts[:, 1], np.float32), du, dv, out)
+    return out

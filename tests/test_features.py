@@ -93,10 +93,10 @@ def test_two_threads_extract_the_same_features(images):
 
 
 def test_overlapped_then_sees_every_row_once_in_order(images, monkeypatch):
-    """extract_overlapped runs ``then`` on chunks of the fine half (taken by both
-    threads) and on the coarse half: the results, in order, cover every row once, as
-    one call over all rows would; from a pool thread (where ``background`` runs inline)
-    it finishes too."""
+    """extract_overlapped runs ``then`` on chunks of the fine levels (published level by
+    level, taken by both threads) and on the coarse half: the results, in order, cover
+    every row once, as one call over all rows would; from a pool thread (where
+    ``background`` runs inline) it finishes too."""
     import reloc.features as F
     from reloc.workers import background
 
@@ -110,5 +110,50 @@ def test_overlapped_then_sees_every_row_once_in_order(images, monkeypatch):
                 lambda: background(F.extract_overlapped, images[0], cfg, then).result(60)):
         kps, desc, n_fine, out = run()
         assert np.array_equal(kps, k1) and np.array_equal(desc, d1)
-        assert 0 < n_fine < len(kps) and len(out) == -(-n_fine // 16) + 1
+        per_level = np.bincount(kps[:n_fine, 4].astype(int))  # chunks never span levels
+        assert 0 < n_fine < len(kps) and len(per_level) == F.FINE_LEVELS
+        assert len(out) == sum(-(-n // 16) for n in per_level) + 1
         assert np.array_equal(np.concatenate(out), d1.astype(np.int64).sum(axis=1))
+
+
+def test_compiled_corners_equal_their_numpy_twins(images, monkeypatch):
+    """The numba FAST scores are OpenCV's own (``KeyPoint.response``), and the grid
+    extraction with the kernels (scores, spread, orientation moments) gives the very
+    keypoints and descriptors of its numpy twin, on real frames, a blurred one (where
+    the weak threshold takes over) and another config."""
+    import reloc.features as F
+    from reloc import kernels
+
+    assert kernels.enabled(), "numba is part of the test extra"
+    for img in images[:3]:
+        for threshold in (20, 7):
+            inner = img[28:-28, 28:-28]  # a view, as the detector passes it
+            kps = cv2.FastFeatureDetector_create(threshold, True).detect(inner, None)
+            pts = np.asarray(cv2.KeyPoint_convert(kps), np.float32)
+            assert len(kps) > 100
+            assert np.array_equal(kernels.fast_scores(inner, pts),
+                                  np.array([k.response for k in kps], np.float32))
+    blurred = cv2.GaussianBlur(images[0], (0, 0), 3.0)
+    for cfg in (OrbConfig(), OrbConfig(n_features=2000, min_fast_threshold=5)):
+        for img in [*images, blurred]:
+            out = {}
+            for mode in ("numba", "numpy"):
+                monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+                out[mode] = F.extract(img, cfg)
+            assert len(out["numba"][0]) > 0.9 * cfg.n_features
+            for a, b in zip(out["numba"], out["numpy"], strict=True):
+                assert np.array_equal(a, b)
+
+
+def test_levels_described_alone_give_opencvs_descriptors(images):
+    """Each level described on its own (``_DescriptorPyramid``, as the two threads do)
+    gives the descriptors of one ``cv2.ORB.compute`` over all levels."""
+    import reloc.features as F
+
+    cfg = OrbConfig()
+    for img in images:
+        kps, arr = F._grid_keypoints(img, cfg)
+        _, ref = cfg.create().compute(img, kps)
+        k1, d1 = F._grid_features(img, cfg, range(cfg.n_levels))
+        assert np.array_equal(k1, arr) and np.array_equal(d1, ref)
+        assert len(np.unique(arr[:, 4])) == cfg.n_levels
