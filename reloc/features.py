@@ -178,8 +178,10 @@ def extract_overlapped(image: np.ndarray, config: OrbConfig,
     # it must not wait for the fine half, which this thread computes afterwards
     help_after = not in_worker_thread()
 
+    pyramid = _DescriptorPyramid(gray, config.scale_factor)
+
     def coarse() -> tuple[np.ndarray, np.ndarray, list[T]]:
-        arr, desc = _grid_features(gray, config, coarse_levels)
+        arr, desc = _grid_features(gray, config, coarse_levels, pyramid=pyramid)
         after = [then(desc)] if then is not None and len(desc) else []
         if help_after:
             fine.work(until_closed=True)
@@ -188,7 +190,7 @@ def extract_overlapped(image: np.ndarray, config: OrbConfig,
     job = background(coarse)
     try:
         fine_arr, fine_desc = _grid_features(gray, config, range(coarse_levels.start),
-                                             on_level=fine.publish)
+                                             on_level=fine.publish, pyramid=pyramid)
     finally:
         fine.close()
     fine.work()
@@ -264,15 +266,17 @@ class _DescriptorPyramid:
     def __init__(self, gray: np.ndarray, scale_factor: float):
         self._levels = [gray]
         self._scale_factor = scale_factor
+        self._lock = threading.Lock()  # (shared by the two halves of extract_overlapped)
 
     def level(self, lev: int) -> np.ndarray:
         h0, w0 = self._levels[0].shape[:2]
-        while len(self._levels) <= lev:
-            s = np.float32(1.0) / np.float32(self._scale_factor ** len(self._levels))
-            size = (int(np.rint(np.float32(w0) * s)), int(np.rint(np.float32(h0) * s)))
-            self._levels.append(cv2.resize(self._levels[-1], size,
-                                           interpolation=cv2.INTER_LINEAR_EXACT))
-        return self._levels[lev]
+        with self._lock:
+            while len(self._levels) <= lev:
+                s = np.float32(1.0) / np.float32(self._scale_factor ** len(self._levels))
+                size = (int(np.rint(np.float32(w0) * s)), int(np.rint(np.float32(h0) * s)))
+                self._levels.append(cv2.resize(self._levels[-1], size,
+                                               interpolation=cv2.INTER_LINEAR_EXACT))
+            return self._levels[lev]
 
 
 def _describer(config: OrbConfig) -> cv2.ORB:
@@ -282,12 +286,14 @@ def _describer(config: OrbConfig) -> cv2.ORB:
 
 
 def _grid_features(gray: np.ndarray, config: OrbConfig, levels: range,
-                   on_level: Callable[[int, np.ndarray], None] | None = None
+                   on_level: Callable[[int, np.ndarray], None] | None = None,
+                   pyramid: _DescriptorPyramid | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The ``grid`` keypoints (N, 6) of ``levels`` (finest first) and their descriptors
-    (N, 32), described level by level (``_DescriptorPyramid``); ``on_level(level,
-    descriptors)`` is called as each level's are ready (coarse to fine)."""
-    pyramid = _DescriptorPyramid(gray, config.scale_factor)
+    (N, 32), described level by level on ``pyramid`` (default: a new one of gray);
+    ``on_level(level, descriptors)`` is called as each level's are ready (coarse to
+    fine)."""
+    pyramid = pyramid or _DescriptorPyramid(gray, config.scale_factor)
     rows: list[np.ndarray] = []
     descs: list[np.ndarray] = []
     for lev, pts, arr in _grid_levels(gray, config, levels):
