@@ -284,3 +284,81 @@ def ic_moments(level, xs, ys, du, dv, out):  # pragma: no cover - compiled
             m01 += p * dv[t]
         out[i, 0] = np.float32(m10)
         out[i, 1] = np.float32(m01)
+
+
+@_jit
+def _rotation_of(w):  # pragma: no cover - compiled
+    # Rodrigues: the rotation matrix of the rotation vector w (as cv2.Rodrigues)
+    theta = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    R = np.eye(3)
+    if theta < 2.220446049250313e-16:
+        return R
+    kx, ky, kz = w[0] / theta, w[1] / theta, w[2] / theta
+    c, s = np.cos(theta), np.sin(theta)
+    c1 = 1.0 - c
+    R[0, 0] = c + c1 * kx * kx
+    R[0, 1] = c1 * kx * ky - s * kz
+    R[0, 2] = c1 * kx * kz + s * ky
+    R[1, 0] = c1 * kx * ky + s * kz
+    R[1, 1] = c + c1 * ky * ky
+    R[1, 2] = c1 * ky * kz - s * kx
+    R[2, 0] = c1 * kx * kz - s * ky
+    R[2, 1] = c1 * ky * kz + s * kx
+    R[2, 2] = c + c1 * kz * kz
+    return R
+
+
+@_jit
+def _solve_spd6(H, g):  # pragma: no cover - compiled
+    # x with H x = g for a symmetric positive definite H (Cholesky); ok False otherwise
+    n = H.shape[0]
+    L = np.zeros((n, n))
+    x = np.zeros(n)
+    for j in range(n):
+        d = H[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return x, False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    y = np.zeros(n)
+    for i in range(n):
+        s = g[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x, True
+
+
+@_jit
+def gauss_newton(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta, iterations
+                 ):  # pragma: no cover - compiled
+    # reloc.geometry._gauss_newton's loop: normal equations, step, left update
+    R = R.copy()
+    t = t.copy()
+    for _ in range(iterations):
+        H, g, n_used = normal_equations(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta)
+        if n_used < 4:
+            break
+        for a in range(6):
+            H[a, a] += 1e-9
+        step, ok = _solve_spd6(H, g)
+        if not ok:
+            break
+        step = -step
+        dR = _rotation_of(step[:3])
+        R = dR @ R
+        t = dR @ t + step[3:]
+        if np.abs(step).max() < 1e-7:
+            return R, t, True
+    return R, t, False

@@ -393,26 +393,20 @@ def _gauss_newton(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarra
     """Up to ``iterations`` Gauss-Newton steps of the Huber-weighted (at ``delta``),
     sigma-scaled reprojection error of the points ``use``; returns the pose and whether
     the last step was below 0.1 urad / 0.1 um."""
-    compiled = kernels.enabled()
-    if compiled:
-        X, uv = np.ascontiguousarray(X), np.ascontiguousarray(uv)
+    if kernels.enabled():  # the same steps, the whole loop compiled
+        return kernels.gauss_newton(X, uv, sig, wts, use, R, t, K, delta, iterations)
     for _ in range(iterations):
-        if compiled:  # the same normal equations as below, in one compiled loop
-            H, g, n_used = kernels.normal_equations(X, uv, sig, wts, use, R, t, K, delta)
-            if n_used < 4:
-                break
-        else:
-            Xc, r = _residuals(X, uv, sig, R, t, K)
-            ok = use & np.isfinite(r).all(axis=1)
-            if ok.sum() < 4:
-                break
-            Xu, ru, su = Xc[ok], r[ok], sig[ok]
-            J = _jacobian(Xu, su, K)
-            e = np.linalg.norm(ru, axis=1)
-            w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[ok]
-            wr = np.repeat(w, 2)
-            H = J.T @ (J * wr[:, None])
-            g = J.T @ (wr * ru.reshape(-1))
+        Xc, r = _residuals(X, uv, sig, R, t, K)
+        ok = use & np.isfinite(r).all(axis=1)
+        if ok.sum() < 4:
+            break
+        Xu, ru, su = Xc[ok], r[ok], sig[ok]
+        J = _jacobian(Xu, su, K)
+        e = np.linalg.norm(ru, axis=1)
+        w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[ok]
+        wr = np.repeat(w, 2)
+        H = J.T @ (J * wr[:, None])
+        g = J.T @ (wr * ru.reshape(-1))
         try:
             step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:

@@ -81,6 +81,23 @@ def normal_equations(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.nd
     return H, g, int(n)
 
 
+def gauss_newton(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,
+                 use: np.ndarray, R_cam_world: np.ndarray, t_cam_world: np.ndarray,
+                 K: np.ndarray, delta: float, iterations: int
+                 ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """``reloc.geometry._gauss_newton`` in one compiled loop (its numpy twin; the same
+    steps to rounding): up to ``iterations`` steps on ``normal_equations``, each solved
+    by Cholesky, the rotation updated on the left by the step's rotation vector; the
+    pose and whether the last step was below 1e-7."""
+    R, t, converged = _compiled().gauss_newton(
+        np.ascontiguousarray(X, np.float64), np.ascontiguousarray(uv, np.float64),
+        np.ascontiguousarray(sig, np.float64), np.ascontiguousarray(w_pt, np.float64),
+        np.ascontiguousarray(use, np.bool_), np.ascontiguousarray(R_cam_world, np.float64),
+        np.ascontiguousarray(t_cam_world, np.float64).reshape(3), float(K[0, 0]),
+        float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(delta), int(iterations))
+    return R, t, bool(converged)
+
+
 def best_reprojecting(q_idx: np.ndarray, points_world: np.ndarray, points_px: np.ndarray,
                       R_cam_world: np.ndarray, t_cam_world: np.ndarray, K: np.ndarray
                       ) -> np.ndarray:

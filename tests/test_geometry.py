@@ -270,8 +270,9 @@ def test_refine_pose_scales_residuals_by_sigma():
 
 
 def test_refine_pose_compiled_equals_numpy(monkeypatch):
-    """The numba normal equations and the numpy ones refine to the same pose (to
-    rounding) with the same inliers, with weights, sigmas and outliers."""
+    """The compiled Gauss-Newton loop (normal equations, Cholesky step, rotation update)
+    and the numpy one refine to the same pose (to rounding) with the same inliers, with
+    weights, sigmas and outliers; so does the PnP refinement."""
     from reloc import kernels
     from reloc.geometry import refine_pose
 
@@ -299,3 +300,12 @@ def test_refine_pose_compiled_equals_numpy(monkeypatch):
     np.testing.assert_allclose(a.t_cam_world, b.t_cam_world, atol=1e-10)
     np.testing.assert_allclose(a.cov, b.cov, rtol=1e-8)
     assert 0 < a.position_std_m < 0.05
+    pnp = {}
+    for mode in ("numba", "numpy"):
+        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+        pnp[mode] = solve_pnp(X, uv, K, ransac_px=3.0)
+    a, b = pnp["numba"], pnp["numpy"]
+    assert np.array_equal(a.inliers, b.inliers) and len(a.inliers) > 300
+    np.testing.assert_allclose(a.R_cam_world, b.R_cam_world, atol=1e-10)
+    np.testing.assert_allclose(a.t_cam_world, b.t_cam_world, atol=1e-10)
+    assert np.linalg.norm(a.t_cam_world - t0) < 0.01
