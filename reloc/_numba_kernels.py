@@ -54,13 +54,10 @@ def _best_two_at(px, py, r, pred, m_desc, p, order, left, x0, y0, band_px, tx, t
 @_jit
 def best_two_projected(X, dir_m, level_m, log_depth_m, m_desc, R, t, centre, fx, fy, cx, cy,
                        w_px, h_px, min_cos, n_levels, log_scale, radii, order, left, x0, y0,
-                       band_px, tx, ty, t_oct, t_desc):  # pragma: no cover - compiled
-    n = X.shape[0]
-    best_j = np.full(n, -1, np.int64)
-    best_d = np.zeros(n, np.int64)
-    second_j = np.full(n, -1, np.int64)
-    second_d = np.zeros(n, np.int64)
-    for p in range(n):
+                       band_px, tx, ty, t_oct, t_desc, lo, hi, best_j, best_d, second_j,
+                       second_d):  # pragma: no cover - compiled
+    # the points lo..hi-1; their rows of the outputs (filled with -1 / 0 by the caller)
+    for p in range(lo, hi):
         x = X[p, 0] * R[0, 0] + X[p, 1] * R[0, 1] + X[p, 2] * R[0, 2] + t[0]
         y = X[p, 0] * R[1, 0] + X[p, 1] * R[1, 1] + X[p, 2] * R[1, 2] + t[1]
         z = X[p, 0] * R[2, 0] + X[p, 1] * R[2, 1] + X[p, 2] * R[2, 2] + t[2]
@@ -80,7 +77,6 @@ def best_two_projected(X, dir_m, level_m, log_depth_m, m_desc, R, t, centre, fx,
         best_j[p], best_d[p], second_j[p], second_d[p] = _best_two_at(
             u, v, radii[pred], pred, m_desc, p, order, left, x0, y0, band_px, tx, ty, t_oct,
             t_desc)
-    return best_j, best_d, second_j, second_d
 
 
 @_jit

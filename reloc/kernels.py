@@ -48,7 +48,7 @@ def best_two_projected(X: np.ndarray, dir_m: np.ndarray, level_m: np.ndarray,
                        t_cam_world: np.ndarray, centre_world: np.ndarray, K: np.ndarray,
                        image_size: tuple[int, int], min_cos: float, n_levels: int,
                        scale_factor: float, radii_px: np.ndarray, table: Any,
-                       t_oct: np.ndarray, t_desc: np.ndarray
+                       t_oct: np.ndarray, t_desc: np.ndarray, threads: int = 1
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The search by projection of ``reloc.localmap.ProjectionSearch`` in one pass: per
     map point X (M, 3) (world; mapped from direction dir_m, at level level_m with log
@@ -58,14 +58,22 @@ def best_two_projected(X: np.ndarray, dir_m: np.ndarray, level_m: np.ndarray,
     ``radii_px[pred]`` of its projection at a level within 1 of its predicted level
     pred (ties: first in band order), as (best_j, best_d, second_j, second_d) (M,);
     j = -1 where there is none or the point is not visible (``ProjectionSearch.project``).
-    ``table`` is the targets' ``reloc.localmap._BandTable``."""
+    ``table`` is the targets' ``reloc.localmap._BandTable``. With ``threads`` 2, the
+    points are split between this thread and a free pool thread (``run_shared``)."""
+    from reloc.workers import run_shared
+
     w, h = image_size
-    return _compiled().best_two_projected(
-        X, dir_m, level_m, log_depth_m, m_desc, R_cam_world, t_cam_world, centre_world,
-        float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(w), float(h),
-        float(min_cos), int(n_levels), float(np.log(scale_factor)), radii_px, table.order,
-        table.left, int(table.x0), int(table.y0), float(table.band_px), table.x, table.y,
-        t_oct, t_desc)
+    n = len(X)
+    out = (np.full(n, -1, np.int64), np.zeros(n, np.int64), np.full(n, -1, np.int64),
+           np.zeros(n, np.int64))
+    args = (X, dir_m, level_m, log_depth_m, m_desc, R_cam_world, t_cam_world, centre_world,
+            float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(w),
+            float(h), float(min_cos), int(n_levels), float(np.log(scale_factor)), radii_px,
+            table.order, table.left, int(table.x0), int(table.y0), float(table.band_px),
+            table.x, table.y, t_oct, t_desc)
+    run_shared(lambda lo, hi: _compiled().best_two_projected(*args, lo, hi, *out), n,
+               parts=threads)
+    return out
 
 
 def normal_equations(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,

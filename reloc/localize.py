@@ -517,7 +517,7 @@ class Localizer:
         res = localmap.verify(feats, self.data, frames, seed, hyp.R_cam_world, hyp.t_cam_world,
                               K, (self.camera.width, self.camera.height),
                               radii_px=cfg.search_radii_px, max_distance=cfg.max_distance,
-                              inlier_px=cfg.pnp_ransac_px)
+                              inlier_px=cfg.pnp_ransac_px, threads=cfg.threads)
         return _Verified(cand, hyp.n_inliers, res, self)
 
     def relative_pose(self, feats: QueryFeatures, cand: Candidate

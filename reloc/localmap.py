@@ -134,8 +134,9 @@ class ProjectionSearch:
     """
 
     def __init__(self, query: QueryFeatures, data: MapData, frames: np.ndarray,
-                 K: np.ndarray, image_size: tuple[int, int]):
+                 K: np.ndarray, image_size: tuple[int, int], *, threads: int = 1):
         self.query, self.K, self.image_size = query, K, image_size
+        self.threads = threads  # 2: the compiled search split with a free pool thread
         self.scale_factor = float(data.orb_config.scale_factor)
         self.n_levels = int(data.orb_config.n_levels)
         self.rows, owner, self.X = (_frame_rows(data, frames) if len(frames)
@@ -192,7 +193,8 @@ class ProjectionSearch:
                 self.X, self.dir_m, self.level_m, self.log_depth_m, self.descriptors64,
                 R_cam_world, t_cam_world, _centre(R_cam_world, t_cam_world), self.K,
                 self.image_size, MIN_VIEW_COS, self.n_levels, self.scale_factor, radii,
-                self.table, query.octave, np.ascontiguousarray(query.descriptors).view(np.uint64))
+                self.table, query.octave, np.ascontiguousarray(query.descriptors).view(np.uint64),
+                threads=self.threads)
             rows, angle_m = self.rows, self.angle_m
         else:
             ok, uv, pred = self.project(R_cam_world, t_cam_world)
@@ -328,11 +330,12 @@ def verify(
     query: QueryFeatures, data: MapData, frames: np.ndarray, seed_pairs: np.ndarray,
     R_cam_world: np.ndarray, t_cam_world: np.ndarray, K: np.ndarray,
     image_size: tuple[int, int], *, radii_px: tuple[float, ...] = (10.0, 3.0),
-    max_distance: int = 64, inlier_px: float = 3.0,
+    max_distance: int = 64, inlier_px: float = 3.0, threads: int = 1,
 ) -> LocalMapResult:
     """Pool ``seed_pairs`` (P, 3) (query_idx, map_row, distance) -- the hypothesis'
     inlier matches -- with matches found by projection, refine, search again with
-    each radius of ``radii_px`` in turn (see the module docstring)."""
+    each radius of ``radii_px`` in turn (see the module docstring). ``threads`` 2: the
+    searches are shared with a free pool thread (the same matches)."""
     sigma = data.orb_config.scale_factor ** query.octave.astype(np.float64)
     chi2 = float(inlier_px) ** 2
     R, t = np.asarray(R_cam_world, np.float64), np.asarray(t_cam_world, np.float64)
@@ -340,7 +343,7 @@ def verify(
     pairs = seeds
     inl = np.ones(len(pairs), bool)
     position_std = np.inf
-    search = ProjectionSearch(query, data, frames, K, image_size)
+    search = ProjectionSearch(query, data, frames, K, image_size, threads=threads)
     for radius in radii_px:
         found = search.search(R, t, radius_px=radius, max_distance=max_distance)
         pairs = best_reprojecting(np.concatenate([pairs[inl], found]), query, data, K, R, t)

@@ -7,6 +7,7 @@ time). Work submitted from a pool thread runs in that thread.
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 from collections.abc import Callable
@@ -43,3 +44,25 @@ def in_worker_thread() -> bool:
     """Whether the calling thread is one of the pool's (where ``background`` runs work
     at once)."""
     return threading.current_thread().name.startswith(_PREFIX)
+
+
+def run_shared(fn: Callable[[int, int], Any], n: int, parts: int = 2) -> None:
+    """``fn(lo, hi)`` over ``parts`` consecutive ranges covering range(n), taken in turn
+    by this thread and one pool thread; a pool thread that is not free before this one
+    is done takes none (this thread does not wait for it). ``fn`` must treat its ranges
+    independently (e.g. fill its own rows of preallocated outputs). From a pool thread,
+    or with one part, ``fn(0, n)`` runs here."""
+    if parts <= 1 or n < parts or in_worker_thread():
+        fn(0, n)
+        return
+    cuts = [n * i // parts for i in range(parts + 1)]
+    todo = itertools.count()  # next(): atomic under the GIL
+
+    def take() -> None:
+        while (i := next(todo)) < parts:
+            fn(cuts[i], cuts[i + 1])
+
+    helper = background(take)
+    take()
+    if not helper.cancel():  # started: it may hold a range
+        helper.result()
