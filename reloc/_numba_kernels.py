@@ -240,9 +240,12 @@ def fast_scores(img, xs, ys, out):  # pragma: no cover - compiled
 
 @_jit
 def spread_pick(xs, ys, score, n, cell, nx, ny):  # pragma: no cover - compiled
-    # reloc.features._spread: cells by float32 division as numpy does, ranks within a
-    # cell by score (stable), then (rank, score) over all cells (stable)
+    # reloc.features._spread without sorting: corners in (cell, weakness, index) order by
+    # two stable counting sorts, their rank within the cell, then the first n by (rank,
+    # weakness, cell, index): every rank below the last one taken, and of that rank the
+    # weakest-last, as numpy's two stable argsorts order them
     m = xs.shape[0]
+    n_cells = nx * ny
     cid = np.empty(m, np.int64)
     weak = np.empty(m, np.int64)
     for i in range(m):
@@ -250,34 +253,73 @@ def spread_pick(xs, ys, score, n, cell, nx, ny):  # pragma: no cover - compiled
         cx = min(np.int64(xs[i] / cell), nx - 1)
         cid[i] = cy * nx + cx
         weak[i] = 255 - np.int64(min(max(score[i], np.float32(0)), np.float32(255)))
-    order = np.argsort(cid * 256 + weak, kind="mergesort")
-    key = np.empty(m, np.int64)
-    rank = 0
+    by_weak = _counting_order(weak, np.arange(m), 256)
+    order = _counting_order(cid, by_weak, n_cells)
+    rank = np.empty(m, np.int64)  # of order[t]
+    count_of_rank = np.zeros(m + 1, np.int64)
+    r = 0
     for t in range(m):
-        i = order[t]
-        if t > 0 and cid[i] != cid[order[t - 1]]:
-            rank = 0
-        key[t] = rank * 256 + weak[i]
-        rank += 1
-    second = np.argsort(key, kind="mergesort")[:n]
-    pick = np.empty(second.shape[0], np.int64)
-    for t in range(second.shape[0]):
-        pick[t] = order[second[t]]
-    return np.sort(pick)
+        if t > 0 and cid[order[t]] != cid[order[t - 1]]:
+            r = 0
+        rank[t] = r
+        count_of_rank[r] += 1
+        r += 1
+    last, below = 0, 0  # the last rank taken, and how many lie below it
+    while below + count_of_rank[last] < n:
+        below += count_of_rank[last]
+        last += 1
+    take = np.zeros(m, np.bool_)
+    at_last = np.empty(count_of_rank[last], np.int64)  # of rank ``last``, in order
+    k = 0
+    for t in range(m):
+        if rank[t] < last:
+            take[order[t]] = True
+        elif rank[t] == last:
+            at_last[k] = order[t]
+            k += 1
+    weakest = _counting_order(weak, at_last, 256)
+    for t in range(n - below):
+        take[weakest[t]] = True
+    return np.flatnonzero(take)
 
 
 @_jit
-def ic_moments(level, xs, ys, du, dv, out):  # pragma: no cover - compiled
-    # intensity-centroid moments (m10, m01) over the disc, summed row by row
+def _counting_order(key, items, n_keys):  # pragma: no cover - compiled
+    # items (indices into key) stably sorted by key[item] in [0, n_keys)
+    count = np.zeros(n_keys + 1, np.int64)
+    for t in range(items.shape[0]):
+        count[key[items[t]] + 1] += 1
+    for b in range(n_keys):
+        count[b + 1] += count[b]
+    out = np.empty(items.shape[0], np.int64)
+    for t in range(items.shape[0]):
+        b = key[items[t]]
+        out[count[b]] = items[t]
+        count[b] += 1
+    return out
+
+
+@_jit
+def ic_moments(level, xs, ys, umax, out):  # pragma: no cover - compiled
+    # intensity-centroid moments (m10, m01) over the disc, row by row: the row at
+    # offset v spans u in [-umax[v + r], umax[v + r]]
+    r = (umax.shape[0] - 1) // 2
     for i in range(xs.shape[0]):
         x = np.int64(np.rint(xs[i]))
         y = np.int64(np.rint(ys[i]))
         m10 = np.int64(0)
         m01 = np.int64(0)
-        for t in range(du.shape[0]):
-            p = np.int64(level[y + dv[t], x + du[t]])
-            m10 += p * du[t]
-            m01 += p * dv[t]
+        for v in range(-r, r + 1):
+            row = level[y + v]
+            w = umax[v + r]
+            s = np.int64(0)
+            su = np.int64(0)
+            for u in range(-w, w + 1):
+                p = np.int64(row[x + u])
+                s += p
+                su += p * u
+            m10 += su
+            m01 += v * s
         out[i, 0] = np.float32(m10)
         out[i, 1] = np.float32(m01)
 

@@ -22,6 +22,7 @@ Two detectors (``OrbConfig.detector``), both with OpenCV's rBRIEF descriptors:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -376,12 +377,19 @@ def _circle(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return _CIRCLE[radius]
 
 
+@functools.cache
+def _disc_rows(radius: int) -> np.ndarray:
+    """Half-widths (2 radius + 1,) of the rows of ``_circle``'s disc, top to bottom."""
+    u, v, _ = _circle(radius)
+    return np.array([int(u[v == row].max()) for row in range(-radius, radius + 1)], np.int64)
+
+
 def _ic_angles(level: np.ndarray, pts: np.ndarray, radius: int) -> np.ndarray:
     """Orientation (degrees, [0, 360)) of corners by the intensity centroid of a disc
     (OpenCV's ICAngle); the corners must lie ``radius`` pixels inside the image."""
     u, v, flat = _circle(radius)
     if kernels.enabled():
-        m = kernels.ic_moments(level, pts, u, v)
+        m = kernels.ic_moments(level, pts, _disc_rows(radius))
     else:
         # (corners lie at least ``radius`` pixels inside the level: no padding needed)
         windows = np.lib.stride_tricks.sliding_window_view(level, (2 * radius + 1,) * 2)

@@ -168,12 +168,13 @@ def spread_pick(pts: np.ndarray, score: np.ndarray, n: int, cell: float, nx: int
         np.ascontiguousarray(score, np.float32), int(n), np.float32(cell), int(nx), int(ny))
 
 
-def ic_moments(level: np.ndarray, pts: np.ndarray, du: np.ndarray, dv: np.ndarray
-               ) -> np.ndarray:
+def ic_moments(level: np.ndarray, pts: np.ndarray, umax: np.ndarray) -> np.ndarray:
     """The intensity-centroid moments (m10, m01) (N, 2) float32 (integers, exact) of
-    corners pts (N, 2) over the disc of pixel offsets (du, dv) int64 of the uint8 image
-    ``level`` (``reloc.features._ic_angles``, whose numpy twin sums them by a product)."""
+    corners pts (N, 2) of the uint8 image ``level`` over the disc whose row at offset v
+    spans u in [-umax[v + r], umax[v + r]] (``reloc.features._ic_angles``, whose numpy
+    twin sums them by a product)."""
     out = np.empty((len(pts), 2), np.float32)
     _compiled().ic_moments(level, np.ascontiguousarray(pts[:, 0], np.float32),
-                           np.ascontiguousarray(pts[:, 1], np.float32), du, dv, out)
+                           np.ascontiguousarray(pts[:, 1], np.float32),
+                           np.ascontiguousarray(umax, np.int64), out)
     return out
