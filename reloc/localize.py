@@ -314,12 +314,12 @@ class Localizer:
 
     def localize(self, query: QueryInput) -> Localization:
         watch = _Stopwatch()
-        feats, knn_lists = self.extract_overlapped(query.image)
+        feats, votes = self.extract_overlapped(query.image)
         watch.lap("extract")
         if self.config.threads >= 2 and self.config.local_map and len(feats):
             # the verification's look-up table, built while retrieve and match run
             background(getattr, feats, "band_table")
-        cands = (self.retrieve(feats, knn_lists) if len(feats) >= self.config.min_keypoints
+        cands = (self.retrieve(feats, votes) if len(feats) >= self.config.min_keypoints
                  else [])
         watch.lap("retrieve")
         return self.conclude(query, feats, [(self, c) for c in cands], watch)
@@ -393,40 +393,41 @@ class Localizer:
                                   threads=self.config.threads)
         return self._features(keypoints, desc)
 
-    def extract_overlapped(self, image: np.ndarray
-                           ) -> tuple[QueryFeatures, tuple[np.ndarray, np.ndarray] | None]:
+    def extract_overlapped(self, image: np.ndarray) -> tuple[QueryFeatures, np.ndarray | None]:
         """``extract``; with ``threads >= 2``, index retrieval and the ``grid`` detector,
-        the features are searched in the index (one faiss thread per call) as soon as
-        they are extracted (``features.extract_overlapped``: the coarse levels by the
-        worker that extracts them, the fine levels in chunks by this thread and, once it
-        is free, the worker). Returns the features and their k-NN lists (for
-        ``retrieve``), or None when they are not searched yet."""
+        the features are searched in the index (one faiss thread per call) and their
+        votes counted as soon as they are extracted (``features.extract_overlapped``:
+        the coarse levels by the worker that extracts them, the fine levels in chunks by
+        this thread and, once it is free, the worker). Returns the features and the
+        votes of every map frame (for ``retrieve``), or None when they are not counted
+        yet. (A descriptor's votes depend on its own k-NN list only: the chunks' votes
+        add up to those of one search of all rows.)"""
         cfg, orb = self.config, self.data.orb_config
         if (cfg.threads < 2 or self.retriever is None
                 or self.retriever.mode is not RetrievalMode.INDEX
                 or orb.detector != "grid" or features.FINE_LEVELS >= orb.n_levels):
             return self.extract(image), None
-        keypoints, desc, _, lists = features.extract_overlapped(
-            image, orb, lambda d: self.retriever.search(d, cfg.knn, threads=1))
-        knn = None
-        if lists:  # the chunks' lists in row order: the same as one search of all rows
-            knn = (np.concatenate([d for d, _ in lists]), np.concatenate([r for _, r in lists]))
-        return self._features(keypoints, desc), knn
+        retriever = self.retriever
+        keypoints, desc, _, parts = features.extract_overlapped(
+            image, orb, lambda d: retriever.votes(retriever.search(d, cfg.knn, threads=1),
+                                                  ratio=cfg.ratio,
+                                                  max_distance=cfg.max_distance))
+        return self._features(keypoints, desc), (np.sum(parts, axis=0) if parts else None)
 
     def _features(self, keypoints: np.ndarray, desc: np.ndarray) -> QueryFeatures:
         undist = (self.camera.undistort_points(keypoints[:, :2]) if len(keypoints)
                   else np.zeros((0, 2)))
         return QueryFeatures(keypoints, undist, desc)
 
-    def retrieve(self, feats: QueryFeatures,
-                 knn_lists: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
-        """The top-K candidate views, most votes first. ``knn_lists``: the index search of
-        the descriptors, when done already (``extract_overlapped``)."""
+    def retrieve(self, feats: QueryFeatures, votes: np.ndarray | None = None
+                 ) -> list[Candidate]:
+        """The top-K candidate views, most votes first. ``votes``: the votes of every map
+        frame, when counted already (``extract_overlapped``)."""
         cfg = self.config
         assert self.retriever is not None, "a Localizer without retrieval"
         return self.retriever.rank(feats.descriptors, top_k=cfg.top_k, ratio=cfg.ratio,
                                    max_distance=cfg.max_distance, knn=cfg.knn,
-                                   mutual=cfg.mutual, knn_lists=knn_lists)
+                                   mutual=cfg.mutual, votes=votes)
 
     def match(self, feats: QueryFeatures, cand: Candidate) -> Candidate:
         """A candidate with its full ratio-tested matches (all its descriptors)."""

@@ -165,11 +165,12 @@ class Retriever:
 
     def rank(self, query_desc: np.ndarray, *, top_k: int = 5, ratio: float = 0.8,
              max_distance: int = 64, knn: int = 8, mutual: bool = False,
-             knn_lists: tuple[np.ndarray, np.ndarray] | None = None) -> list[Candidate]:
+             votes: np.ndarray | None = None) -> list[Candidate]:
         """The ``top_k`` frames with most votes (ties: lower frame first), best first,
         frames without a vote left out. ``exact`` candidates come matched (their votes
-        are their matches); ``index`` candidates are matched by ``match``. ``knn_lists``:
-        the result of ``search(query_desc, knn)`` when it is already known."""
+        are their matches); ``index`` candidates are matched by ``match``. ``votes``
+        (index mode): ``self.votes(self.search(query_desc, knn), ...)`` when it is
+        already known (e.g. added up over chunks of the descriptors)."""
         if len(query_desc) == 0:
             return []
         if self.mode is RetrievalMode.EXACT:
@@ -182,16 +183,24 @@ class Retriever:
                 cands = [self.match(query_desc, c, ratio=ratio, max_distance=max_distance,
                                     mutual=True) for c in cands]
             return cands
-        from reloc.index import frame_votes, top_frames
+        from reloc.index import top_frames
 
-        if knn_lists is None:
-            knn_lists = self.search(query_desc, knn)
-        dist, rows = knn_lists
-        votes, _ = frame_votes(dist, rows, None, self.data.n_frames, ratio=ratio,
-                               max_distance=max_distance,
-                               feature_offsets=self.data.feature_offsets)
+        if votes is None:
+            votes = self.votes(self.search(query_desc, knn), ratio=ratio,
+                               max_distance=max_distance)
         return [Candidate(int(f), int(votes[f]), _EMPTY, _EMPTY, np.zeros(0, np.int32),
                           matched=False) for f in top_frames(votes, top_k)]
+
+    def votes(self, knn_lists: tuple[np.ndarray, np.ndarray], *, ratio: float = 0.8,
+              max_distance: int = 64) -> np.ndarray:
+        """Votes (n_frames,) int64 of the query descriptors whose k-NN lists (distances,
+        map rows) (M, k) are given (``reloc.index.frame_votes``)."""
+        from reloc.index import frame_votes
+
+        dist, rows = knn_lists
+        return frame_votes(dist, rows, None, self.data.n_frames, ratio=ratio,
+                           max_distance=max_distance,
+                           feature_offsets=self.data.feature_offsets)[0]
 
     def match(self, query_desc: np.ndarray, cand: Candidate, *, ratio: float = 0.8,
               max_distance: int = 64, mutual: bool = False) -> Candidate:

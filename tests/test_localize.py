@@ -118,8 +118,9 @@ def test_single_image_exit_code_and_human_output(fr1_map, fr1_dir, tmp_path):
 
 
 def test_two_threads_give_the_same_answers(fr1_map, fr1_dir):
-    """threads=2 (ORB levels and the first candidate's two-view geometry in a worker
-    thread) answers exactly as one thread does."""
+    """threads=2 (ORB levels, their index search and votes counted per chunk, the search
+    by projection and the first candidate's two-view geometry shared with pool threads)
+    answers exactly as one thread does."""
     from reloc.images import read_gray
     from reloc.localize import LocalizeConfig, QueryInput, load_localizer
     from reloc.tum import load_sequence
