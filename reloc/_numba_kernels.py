@@ -400,3 +400,51 @@ def gauss_newton(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta, iterations
         if np.abs(step).max() < 1e-7:
             return R, t, True
     return R, t, False
+
+
+@_jit
+def frame_votes(dist, rows, offsets, n_frames, ratio, max_distance, votes
+                ):  # pragma: no cover - compiled
+    # reloc.index.frame_votes' votes: per query list, each frame's best neighbour (least
+    # (distance, position)) votes when within max_distance and below ratio x the least
+    # distance of the frame's other neighbours, or x the list's last valid distance when
+    # it has none; frames by binary search of the rows in offsets
+    m, k = dist.shape
+    frame = np.empty(k, np.int64)
+    dcl = np.empty(k, np.int64)
+    for i in range(m):
+        n_valid = 0
+        for a in range(k):
+            dcl[a] = min(np.int64(dist[i, a]), 1023)
+            r = rows[i, a]
+            if r < 0:
+                frame[a] = n_frames
+                continue
+            n_valid += 1
+            lo, hi = 0, offsets.shape[0]  # the last offset <= r
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if offsets[mid] <= r:
+                    lo = mid
+                else:
+                    hi = mid
+            frame[a] = lo
+        largest = dcl[max(n_valid - 1, 0)]
+        for a in range(k):
+            f = frame[a]
+            if f >= n_frames:
+                continue
+            best = True
+            d2 = np.int64(-1)
+            for b in range(k):
+                if b == a or frame[b] != f:
+                    continue
+                if dcl[b] < dcl[a] or (dcl[b] == dcl[a] and b < a):
+                    best = False
+                    break
+                if d2 < 0 or dcl[b] < d2:
+                    d2 = dcl[b]
+            if d2 < 0:
+                d2 = largest
+            if best and dcl[a] <= max_distance and dcl[a] < ratio * d2:
+                votes[f] += 1

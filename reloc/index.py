@@ -957,6 +957,21 @@ def frame_votes(dist: np.ndarray, rows: np.ndarray, feature_frame: np.ndarray | 
     return votes, matches
 
 
+def frame_vote_counts(dist: np.ndarray, rows: np.ndarray, n_frames: int, ratio: float = 0.8,
+                      max_distance: int = 64, *, feature_offsets: np.ndarray) -> np.ndarray:
+    """``frame_votes``' votes alone (n_frames,) int64, compiled when ``reloc.kernels`` is
+    enabled (the same counts; without its match list or the GIL)."""
+    from reloc import kernels
+
+    dist, rows = np.asarray(dist), np.asarray(rows)
+    offsets = np.asarray(feature_offsets, np.int64)
+    if (not kernels.enabled() or dist.shape != rows.shape or dist.ndim != 2
+            or rows.size == 0 or rows.max() >= offsets[-1]):
+        return frame_votes(dist, rows, None, n_frames, ratio, max_distance,
+                           feature_offsets=offsets)[0]  # (and its errors)
+    return kernels.frame_votes(dist, rows, offsets, n_frames, ratio, max_distance)
+
+
 def top_frames(votes: np.ndarray, top_k: int, min_votes: int = 1) -> np.ndarray:
     """The ``top_k`` frames with most votes (ties: lower frame first), at least ``min_votes``."""
     votes = np.asarray(votes)

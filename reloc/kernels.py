@@ -178,3 +178,15 @@ def ic_moments(level: np.ndarray, pts: np.ndarray, umax: np.ndarray) -> np.ndarr
                            np.ascontiguousarray(pts[:, 1], np.float32),
                            np.ascontiguousarray(umax, np.int64), out)
     return out
+
+
+def frame_votes(dist: np.ndarray, rows: np.ndarray, offsets: np.ndarray, n_frames: int,
+                ratio: float, max_distance: int) -> np.ndarray:
+    """The votes (n_frames,) int64 of ``reloc.index.frame_votes`` (its numpy twin) for
+    k-NN lists dist / rows (M, k) (rows -1: none) over frames owning the rows
+    offsets[f]:offsets[f+1]."""
+    votes = np.zeros(int(n_frames), np.int64)
+    _compiled().frame_votes(np.ascontiguousarray(dist), np.ascontiguousarray(rows, np.int64),
+                            np.ascontiguousarray(offsets, np.int64), int(n_frames),
+                            float(ratio), int(max_distance), votes)
+    return votes

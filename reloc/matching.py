@@ -195,12 +195,12 @@ class Retriever:
               max_distance: int = 64) -> np.ndarray:
         """Votes (n_frames,) int64 of the query descriptors whose k-NN lists (distances,
         map rows) (M, k) are given (``reloc.index.frame_votes``)."""
-        from reloc.index import frame_votes
+        from reloc.index import frame_vote_counts
 
         dist, rows = knn_lists
-        return frame_votes(dist, rows, None, self.data.n_frames, ratio=ratio,
-                           max_distance=max_distance,
-                           feature_offsets=self.data.feature_offsets)[0]
+        return frame_vote_counts(dist, rows, self.data.n_frames, ratio=ratio,
+                                 max_distance=max_distance,
+                                 feature_offsets=self.data.feature_offsets)
 
     def match(self, query_desc: np.ndarray, cand: Candidate, *, ratio: float = 0.8,
               max_distance: int = 64, mutual: bool = False) -> Candidate:

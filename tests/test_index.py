@@ -282,6 +282,35 @@ def test_frame_votes_hand_made_example():
     assert not (matches[:, 0] == 4).any()
 
 
+def test_compiled_vote_counts_equal_frame_votes(monkeypatch):
+    """The compiled vote count (``frame_vote_counts``) equals ``frame_votes``' votes on
+    the hand-made lists, on random lists with ties, repeated frames and missing
+    neighbours, and for other ratios and distances; without numba it is frame_votes."""
+    from reloc import kernels
+    from reloc.index import frame_vote_counts
+
+    assert kernels.enabled(), "numba is part of the test extra"
+    dist, rows, ff = _example()
+    offsets = np.searchsorted(ff, np.arange(6))  # frame f owns rows offsets[f]:offsets[f+1]
+    rng = np.random.default_rng(3)
+    m, k, n_frames = 3000, 8, 40
+    offsets_r = np.concatenate([[0], np.cumsum(rng.integers(1, 30, n_frames))])
+    rows_r = rng.integers(0, offsets_r[-1], (m, k))
+    dist_r = np.sort(rng.integers(20, 90, (m, k)), axis=1)  # many ties
+    cut = rng.integers(0, k + 1, m)  # missing neighbours at the end of some lists
+    miss = np.arange(k)[None, :] >= cut[:, None]
+    rows_r[miss], dist_r[miss] = -1, MISSING_DISTANCE
+    for d, r, off, nf in ((dist, rows, offsets, 5), (dist_r, rows_r, offsets_r, n_frames)):
+        for ratio, max_d in ((0.8, 64), (0.9, 70), (1.0, 256)):
+            ref, _ = frame_votes(d, r, None, nf, ratio, max_d, feature_offsets=off)
+            got = frame_vote_counts(d, r, nf, ratio, max_d, feature_offsets=off)
+            np.testing.assert_array_equal(got, ref)
+            assert ref.sum() > 0
+    monkeypatch.setenv(kernels.KERNELS_ENV, "numpy")
+    np.testing.assert_array_equal(frame_vote_counts(dist, rows, 5, feature_offsets=offsets),
+                                  [2, 1, 0, 1, 0])
+
+
 def _clustered_map(rng, n_frames=30, per_frame=60, n_queries=200):
     """Map frames of noisy copies of query descriptors (so that real matches exist), the
     rest random; returns query descriptors, map descriptors and frame of each map row."""
