@@ -4,8 +4,9 @@
 modules its tasks unpickle). It therefore imports only what one frame needs -- cv2,
 numpy, ``reloc.camera``, ``reloc.features``, ``reloc.images`` -- and neither scipy
 nor h5py (``reloc.build`` pulls in both through ``reloc.tum`` and ``reloc.mapdb``,
-which costs a worker ~0.5 s of start-up). Tasks and results are plain values and
-numpy arrays for the same reason. ``--jobs 1`` runs the same ``frame_arrays``, so
+which costs a worker ~0.5 s of start-up) nor numba (which imports scipy; a task
+extracts with the numpy twins of ``reloc.kernels``, which give the same features).
+Tasks and results are plain values and numpy arrays for the same reason. ``--jobs 1`` runs the same ``frame_arrays``, so
 the map does not depend on the number of jobs.
 """
 
@@ -21,6 +22,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from reloc import kernels
 from reloc.camera import Camera
 from reloc.features import OrbConfig, extract
 from reloc.geometry import camera_to_world
@@ -79,9 +81,11 @@ def run_chunk(
     root: Path, camera: Camera, orb: OrbConfig, specs: list[FrameSpec],
     blobs: list[tuple[bytes, bytes]] | None = None,
 ) -> list[FrameArrays]:
-    """``frame_arrays`` of consecutive frames (one task of a worker process)."""
-    return [frame_arrays(root, spec, camera, orb, None if blobs is None else blobs[i])
-            for i, spec in enumerate(specs)]
+    """``frame_arrays`` of consecutive frames (one task of a worker process), with the
+    numpy twins of the compiled kernels (the same features; numba is not imported)."""
+    with kernels.numpy_twins():
+        return [frame_arrays(root, spec, camera, orb, None if blobs is None else blobs[i])
+                for i, spec in enumerate(specs)]
 
 
 def ready() -> int:

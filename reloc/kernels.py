@@ -1,20 +1,25 @@
-"""Compiled inner loops of the verification and the retrieval scan, when numba is
+"""Compiled inner loops of ORB extraction, retrieval and verification, when numba is
 installed (``reloc[fast]``).
 
 Each kernel has a numpy twin in the module that uses it and gives the same answers
-(tested against it): the search by projection (projection, visibility and the two
-nearest keypoints) and the choice of the best reprojecting match give the same matches
-in the same order (their arithmetic is spelled out in the same order; only ``log`` and
-BLAS may round the last bit differently), the normal equations of the pose refinement
-agree to rounding. ``enabled()`` says whether the kernels are used: numba
-importable and ``$RELOC_KERNELS`` not ``numpy``. They are compiled on first use and
-cached on disk by numba (``cache=True``), and release the GIL.
+(tested against it): the grid detector's FAST scores (OpenCV's own), spread and
+orientation moments give the same features; the retrieval's list scan and vote count
+the same neighbours and votes; the search by projection (projection, visibility and the
+two nearest keypoints) and the choice of the best reprojecting match give the same
+matches in the same order (their arithmetic is spelled out in the same order; only
+``log`` and BLAS may round the last bit differently); the Gauss-Newton pose refinement
+agrees to rounding. ``enabled()`` says whether the kernels are used: numba importable,
+``$RELOC_KERNELS`` not ``numpy`` and the thread not inside ``numpy_twins``. They are
+compiled on first use and cached on disk by numba (``cache=True``), and release the GIL.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import threading
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -31,9 +36,26 @@ def _numba() -> Any:
     return numba
 
 
+_THREAD = threading.local()
+
+
 def enabled() -> bool:
-    """Whether the compiled kernels are used (numba installed, not disabled)."""
-    return os.environ.get(KERNELS_ENV, "").lower() != "numpy" and _numba() is not None
+    """Whether the compiled kernels are used (numba installed, not disabled by
+    ``$RELOC_KERNELS`` or, in this thread, by ``numpy_twins``)."""
+    return (not getattr(_THREAD, "numpy", False)
+            and os.environ.get(KERNELS_ENV, "").lower() != "numpy" and _numba() is not None)
+
+
+@contextlib.contextmanager
+def numpy_twins() -> Iterator[None]:
+    """Inside, this thread uses the numpy twins and never imports numba (a build worker
+    process, which starts faster without numba and scipy; the same results)."""
+    before = getattr(_THREAD, "numpy", False)
+    _THREAD.numpy = True
+    try:
+        yield
+    finally:
+        _THREAD.numpy = before
 
 
 @functools.cache
