@@ -6,8 +6,8 @@ numpy, ``reloc.camera``, ``reloc.features``, ``reloc.images`` -- and neither sci
 nor h5py (``reloc.build`` pulls in both through ``reloc.tum`` and ``reloc.mapdb``,
 which costs a worker ~0.5 s of start-up) nor numba (which imports scipy; a task
 extracts with the numpy twins of ``reloc.kernels``, which give the same features).
-Tasks and results are plain values and numpy arrays for the same reason. ``--jobs 1`` runs the same ``frame_arrays``, so
-the map does not depend on the number of jobs.
+Tasks and results are plain values and numpy arrays for the same reason. ``--jobs 1``
+runs the same ``frame_arrays``, so the map does not depend on the number of jobs.
 """
 
 from __future__ import annotations
