@@ -48,8 +48,8 @@ def main(argv: list[str] | None = None) -> None:
     # this module (multiprocessing's spawn re-imports __main__)
     import numpy as np
 
-    from reloc.build import build_map, default_jobs
-    from reloc.mapdb import read_map
+    from reloc.build.builder import build_map, default_jobs
+    from reloc.mapfile.mapdb import read_map
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequence", type=Path,

@@ -53,13 +53,13 @@ def main(argv: list[str] | None = None) -> None:
     import numpy as np
     from distributed import Client, LocalCluster
 
-    from reloc.build import build_map
-    from reloc.distributed import shard_client
-    from reloc.images import read_gray
-    from reloc.localize import QueryInput, load_localizer
-    from reloc.mapdb import read_map
-    from reloc.mapset import load_map_set
-    from reloc.tum import load_sequence
+    from reloc.build.builder import build_map
+    from reloc.distributed.cluster import shard_client
+    from reloc.io.images import read_gray
+    from reloc.io.tum import load_sequence
+    from reloc.localization.localize import QueryInput, load_localizer
+    from reloc.localization.mapset import load_map_set
+    from reloc.mapfile.mapdb import read_map
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequence", type=Path,
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
                            dashboard_address=None)
     client = Client(cluster)
-    client.run(lambda: __import__("reloc.build"))  # the imports of a first task
+    client.run(lambda: __import__("reloc.build.builder"))  # the imports of a first task
     startup_s = time.perf_counter() - t0
     build_s: dict[str, list[float]] = {"jobs": [], "dask": []}
     loads, peaks = [], {}

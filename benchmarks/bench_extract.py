@@ -34,8 +34,8 @@ def main(argv: list[str] | None = None) -> None:
     configure_process()
     import cv2
 
-    from reloc.features import OrbConfig, extract
-    from reloc.images import read_gray
+    from reloc.features.orb import OrbConfig, extract
+    from reloc.io.images import read_gray
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=shared_data_dir())

@@ -137,7 +137,7 @@ def lib_build_real(sequence: Path, out: Path, jobs: int | None,
                    holdout_every: int = HOLDOUT_EVERY) -> int:
     """``build_map`` of a TUM sequence (every ``holdout_every``-th frame held out, 0 =
     none), no index; returns the number of mapped frames."""
-    from reloc.build import build_map
+    from reloc.build.builder import build_map
 
     rep = build_map(sequence, out, overwrite=True, holdout_every=holdout_every, index="none",
                     **({} if jobs is None else {"jobs": jobs}))
@@ -146,7 +146,7 @@ def lib_build_real(sequence: Path, out: Path, jobs: int | None,
 
 def lib_read_map(path: Path, full: bool = False):
     """A map file as ``MapData``; ``full``: arrays in RAM, no index (a source map)."""
-    from reloc.mapdb import read_map
+    from reloc.mapfile.mapdb import read_map
 
     return read_map(path, load_index=False, mmap=False) if full else read_map(path)
 
@@ -154,7 +154,7 @@ def lib_read_map(path: Path, full: bool = False):
 def lib_assemble(real, frames: dict[str, Any], offsets: np.ndarray,
                  arrays: dict[str, np.ndarray], name: str, build: dict[str, Any]):
     """A ``MapData`` with ``real``'s camera, settings and queries and the given rows."""
-    from reloc.mapdb import Features, FrameTable, MapData
+    from reloc.mapfile.mapdb import Features, FrameTable, MapData
 
     return MapData(
         camera=real.camera, orb_config=real.orb_config, frames=FrameTable(**frames),
@@ -165,8 +165,8 @@ def lib_assemble(real, frames: dict[str, Any], offsets: np.ndarray,
 
 def lib_index_and_write(data, path: Path) -> dict[str, Any]:
     """Build the default retrieval index into ``data`` and write the map; timings."""
-    from reloc.index import DEFAULT_INDEX, build_index, store_index, use_default_threads
-    from reloc.mapdb import write_map
+    from reloc.mapfile.mapdb import write_map
+    from reloc.retrieval.index import DEFAULT_INDEX, build_index, store_index, use_default_threads
 
     use_default_threads()
     t = time.perf_counter()
@@ -182,7 +182,7 @@ def lib_index_and_write(data, path: Path) -> dict[str, Any]:
 
 def lib_localizer(data, retrieval: str):
     """A ``Localizer`` with the default settings and ``retrieval`` "index" or "exact"."""
-    from reloc.localize import LocalizeConfig, Localizer
+    from reloc.localization.localize import LocalizeConfig, Localizer
 
     return Localizer(data, LocalizeConfig(retrieval=retrieval))
 
@@ -196,7 +196,7 @@ def lib_query_rows(data) -> tuple[list[int], np.ndarray]:
 
 def lib_queries(data) -> tuple[list[np.ndarray], np.ndarray]:
     """The held-out frames with ground truth: gray images and ``t_world_cam`` (Q, 7)."""
-    from reloc.images import read_gray
+    from reloc.io.images import read_gray
 
     todo, poses = lib_query_rows(data)
     images = [read_gray(Path(data.sequence_dir) / data.heldout.rgb[i]) for i in todo]
@@ -215,7 +215,7 @@ class Answer:
 
 def lib_localize(localizer, image: np.ndarray) -> Answer:
     """End to end: ``Localizer.localize``, timed around the call."""
-    from reloc.localize import QueryInput
+    from reloc.localization.localize import QueryInput
 
     t = time.perf_counter()
     r = localizer.localize(QueryInput(image))

@@ -5,7 +5,7 @@ the ground-truth-posed map on the same queries.
 
 Protocol: revisit on fr1_xyz (``../shared/PROTOCOLS.md``): map the first half of the
 recording by time (``build-map --range :T/2``), query every frame of the second half with
-``reloc.evaluation.evaluate`` (errors against the folder's ``groundtruth.txt``).
+``reloc.evaluation.evaluator.evaluate`` (errors against the folder's ``groundtruth.txt``).
 
 Maps: ``groundtruth`` (``build-map`` as usual); ``drift-sN`` (``build-map --poses FILE``)
 with FILE the ground truth at the colour timestamps (as a SLAM run writes its camera
@@ -60,8 +60,8 @@ def drifting_trajectory(timestamps_s: np.ndarray, poses_gt: np.ndarray, seed: in
 def write_poses(seq_dir: Path, path: Path, seed: int, every: int = 1) -> dict[str, Any]:
     """Write the drifting trajectory of the colour frames (every ``every``-th) to ``path``;
     returns its error against the ground truth."""
-    from reloc.geometry import pose_errors
-    from reloc.tum import load_sequence, write_trajectory
+    from reloc.core.geometry import pose_errors
+    from reloc.io.tum import load_sequence, write_trajectory
 
     seq = load_sequence(seq_dir)
     frames = [f for f in seq.frames if f.t_world_cam is not None]
@@ -80,9 +80,9 @@ def main(argv: list[str] | None = None) -> None:
     from benchmarks.common import configure_process
 
     configure_process()
-    from reloc.build import build_map
-    from reloc.evaluation import evaluate
-    from reloc.tum import read_file_list
+    from reloc.build.builder import build_map
+    from reloc.evaluation.evaluator import evaluate
+    from reloc.io.tum import read_file_list
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=shared_data_dir())

@@ -5,7 +5,7 @@ retrieval in the same run.
         [--modes index,exact] [--set key=value ...] [--workdir DIR]
 
 Protocols (each a split of one shared recording into map and query frames; the queries
-never enter the map; maps built by ``reloc.build.build_map`` as ``reloc build-map`` does):
+never enter the map; maps built by ``reloc.build.builder.build_map`` as ``reloc build-map`` does):
 
 * ``revisit``: map the first half of the recording by time (``--range :T/2``), query every
   frame of the second half (fr1_xyz, fr3_teddy).
@@ -21,7 +21,7 @@ Per protocol and mode: queries, localized, within 1 cm/1 deg ... 10 cm/10 deg (f
 all queries), median / p90 / max errors, accepted queries worse than 25 cm or 10 deg and
 worse than 5 cm / 5 deg, latency median / p95, recall@1 by view overlap, and the ceiling:
 the queries that have a mapped view seeing >= 30 % of their depth points (ground truth).
-Every query is localized with the library's ``reloc.evaluation.evaluate``, so the figures are
+Every query is localized with the library's ``reloc.evaluate``, so the figures are
 ``reloc evaluate``'s. Results: a table on stdout, JSON at ``--out``.
 """
 
@@ -49,7 +49,7 @@ MODES = ("index", "exact")
 
 
 def _duration_s(seq_dir: Path) -> float:
-    from reloc.tum import read_file_list
+    from reloc.io.tum import read_file_list
 
     stamps, _ = read_file_list(seq_dir / "rgb.txt")
     return float(stamps[-1] - stamps[0])
@@ -79,8 +79,8 @@ def map_specs(data: Path, protocols: list[str]) -> list[dict[str, Any]]:
 
 def ensure_map(spec: dict[str, Any], data: Path, workdir: Path, orb) -> Path:
     """Build (or reuse from an earlier run with the same settings) the map of a spec."""
-    from reloc.build import build_map
-    from reloc.mapdb import FORMAT_VERSION
+    from reloc.build.builder import build_map
+    from reloc.mapfile.mapdb import FORMAT_VERSION
 
     key = json.dumps({"seq": spec["sequence"], "build": spec["build"], "orb": orb.to_dict(),
                       "format": FORMAT_VERSION}, sort_keys=True, default=str)
@@ -140,9 +140,9 @@ def main(argv: list[str] | None = None) -> None:
     from benchmarks.common import configure_process
 
     configure_process()
-    from reloc.evaluation import evaluate, summarize_records
-    from reloc.features import OrbConfig
-    from reloc.localize import LocalizeConfig, load_localizer
+    from reloc.evaluation.evaluator import evaluate, summarize_records
+    from reloc.features.orb import OrbConfig
+    from reloc.localization.localize import LocalizeConfig, load_localizer
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=shared_data_dir())

@@ -39,10 +39,10 @@ def ensure_map(frames: int, workdir: Path, every: int = 11) -> Path:
     import hashlib
     import json
 
-    from reloc.build import build_map, default_jobs
-    from reloc.features import OrbConfig
-    from reloc.index import DEFAULT_INDEX
-    from reloc.mapdb import FORMAT_VERSION
+    from reloc.build.builder import build_map, default_jobs
+    from reloc.features.orb import OrbConfig
+    from reloc.mapfile.mapdb import FORMAT_VERSION
+    from reloc.retrieval.index import DEFAULT_INDEX
     from reloc.synth import synthesize_sequence
 
     n_total = frames + frames // (every - 1)
@@ -68,7 +68,7 @@ BLOCK = 10  # queries in a row per variant (``run_queries``)
 @contextlib.contextmanager
 def kernels_mode(mode: str | None):
     """``$RELOC_KERNELS`` set to ``mode`` (None: as it was) while inside."""
-    from reloc.kernels import KERNELS_ENV
+    from reloc.core.kernels import KERNELS_ENV
 
     old = os.environ.get(KERNELS_ENV)
     if mode is not None:
@@ -93,8 +93,8 @@ def run_queries(variants: dict, data, rows, warmup: int = 1,
     A pose more than ``wrong_place_m`` from the ground truth counts as ``wrong_place``
     (localized, but elsewhere) and stays out of the error medians.
     """
-    from reloc.images import read_gray
-    from reloc.localize import QueryInput
+    from reloc.io.images import read_gray
+    from reloc.localization.localize import QueryInput
 
     rows = list(rows)
     images = [read_gray(Path(data.sequence_dir) / data.heldout.rgb[i]) for i in rows]
@@ -131,9 +131,9 @@ def run_queries(variants: dict, data, rows, warmup: int = 1,
 
 def main(argv: list[str] | None = None) -> None:
     configure_process()  # before anything imports faiss
-    from reloc import kernels
-    from reloc.localize import LocalizeConfig, Localizer
-    from reloc.mapdb import read_map
+    from reloc.core import kernels
+    from reloc.localization.localize import LocalizeConfig, Localizer
+    from reloc.mapfile.mapdb import read_map
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1000)

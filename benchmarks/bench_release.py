@@ -41,10 +41,10 @@ WORKER = r"""
 import json, sys, tempfile
 from pathlib import Path
 import numpy as np
-from reloc.build import build_map
-from reloc.images import read_gray
-from reloc.localize import LocalizeConfig, Localizer, QueryInput
-from reloc.mapdb import read_map
+from reloc.build.builder import build_map
+from reloc.io.images import read_gray
+from reloc.localization.localize import LocalizeConfig, Localizer, QueryInput
+from reloc.mapfile.mapdb import read_map
 
 data_dir, every = Path(sys.argv[1]), int(sys.argv[2])
 out = []

@@ -92,8 +92,8 @@ def loadavg() -> list[float]:
 
 
 def query_descriptors(data) -> list[np.ndarray]:
-    from reloc.features import extract
-    from reloc.images import read_gray
+    from reloc.features.orb import extract
+    from reloc.io.images import read_gray
 
     out = []
     for rel in data.heldout.rgb:
@@ -129,7 +129,7 @@ def recall(d: np.ndarray, d_exact: np.ndarray) -> tuple[float, float]:
 
 
 def vote_agreement(res, res_exact, feature_frame, n_frames, source=None) -> dict[str, float]:
-    from reloc.index import frame_votes, top_frames
+    from reloc.retrieval.index import frame_votes, top_frames
 
     v, _ = frame_votes(*res, feature_frame, n_frames, RATIO, MAX_DISTANCE)
     ve, _ = frame_votes(*res_exact, feature_frame, n_frames, RATIO, MAX_DISTANCE)
@@ -150,7 +150,7 @@ def mean_of(dicts: list[dict[str, float]]) -> dict[str, float]:
 
 
 def set_threads(n: int) -> None:
-    from reloc.index import set_num_threads
+    from reloc.retrieval.index import set_num_threads
 
     set_num_threads(n)
 
@@ -163,7 +163,7 @@ def search_fn(index, k):
 
 
 def run_real(data, queries, args) -> list[dict[str, Any]]:
-    from reloc.index import build_index, frame_votes
+    from reloc.retrieval.index import build_index, frame_votes
 
     desc, ff, nf = data.features.descriptors, data.feature_frame, data.n_frames
     k = args.k
@@ -241,7 +241,7 @@ def synthesize(desc: np.ndarray, offsets: np.ndarray, response: np.ndarray, n_fr
 
 
 def run_scale(data, queries, n_frames: int, args) -> list[dict[str, Any]]:
-    from reloc.index import build_index
+    from reloc.retrieval.index import build_index
 
     k = args.k
     t = time.perf_counter()
@@ -322,7 +322,7 @@ def _ints(text: str) -> list[int]:
 
 def main(argv: list[str] | None = None) -> None:
     configure_process()  # before anything imports faiss
-    from reloc.mapdb import read_map
+    from reloc.mapfile.mapdb import read_map
 
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_retrieval",
                                  description=__doc__.split("\n")[0])

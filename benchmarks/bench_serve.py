@@ -3,7 +3,7 @@
 The map is bench_query's (``ensure_map``: 1000 synthetic frames mapped, every 11th held
 out). The clients send the map's 100 held-out frames, not fr1 frames: against a
 synthetic room those would all be "no match", which measures nothing. Each of N client
-threads (``reloc.client.ServiceClient``, one request at a time) cycles through the
+threads (``reloc.service.client.ServiceClient``, one request at a time) cycles through the
 frames for ``--seconds``; every answer is checked against the frame's ground truth
 (localized within 5 cm, else counted in ``wrong``). Reported per N: throughput
 (answers/s), p50/p95/p99 latency as the client sees it, errors (non-200 or no answer),
@@ -102,8 +102,8 @@ def _free_port() -> int:
 
 def start_server(map_path: Path, workers: int, queue: int, in_process: bool = False
                  ) -> tuple[subprocess.Popen, str]:
-    from reloc.client import ServiceClient
-    from reloc.errors import ServiceError
+    from reloc.core.errors import ServiceError
+    from reloc.service.client import ServiceClient
 
     port = _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "reloc", "serve", "--map", str(map_path),
@@ -130,9 +130,9 @@ def load_level(url: str, frames: list[tuple[bytes, object]], n_clients: int,
     """``n_clients`` threads sending ``frames`` (bytes, true t_world_cam) for ``seconds``."""
     import numpy as np
 
-    from reloc.client import ServiceClient
-    from reloc.errors import ServiceError
-    from reloc.geometry import pose_errors
+    from reloc.core.errors import ServiceError
+    from reloc.core.geometry import pose_errors
+    from reloc.service.client import ServiceClient
 
     client = ServiceClient(url)
     latencies_ms: list[float] = []
@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
     args.workdir.mkdir(parents=True, exist_ok=True)
     levels = [int(x) for x in args.clients.split(",")]
 
-    from reloc.mapdb import read_map
+    from reloc.mapfile.mapdb import read_map
 
     map_path = ensure_map(args.frames, args.workdir)
     data = read_map(map_path, load_index=False)

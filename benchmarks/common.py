@@ -84,10 +84,10 @@ def provenance() -> dict[str, Any]:
 
 def configure_process() -> None:
     """The first call of every benchmark's ``main``: the process settings the ``reloc``
-    CLI uses (``OMP_WAIT_POLICY=PASSIVE`` before faiss loads; see ``reloc.process``),
+    CLI uses (``OMP_WAIT_POLICY=PASSIVE`` before faiss loads; see ``reloc.core.process``),
     so that a benchmark measures what the CLI runs; and the start snapshot of the
     provenance (``run_started``: the commit that runs, not the one at the end)."""
-    from reloc.process import configure_process as configure
+    from reloc.core.process import configure_process as configure
 
     run_started()
     warning = configure()

@@ -8,11 +8,11 @@ from pathlib import Path
 
 import click
 
-from reloc.camera import PRESETS
 from reloc.cli.main import FiniteFloatRange, cli, configure_logging, human_bytes, progress_bar
-from reloc.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind
-from reloc.layout_kinds import LAYOUTS
-from reloc.settings import QUERY_SETTINGS
+from reloc.core.camera import PRESETS
+from reloc.io.layout_kinds import LAYOUTS
+from reloc.localization.settings import QUERY_SETTINGS
+from reloc.retrieval.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind
 
 
 def verbosity_options(func):
@@ -42,7 +42,7 @@ CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YA
 
 
 def _setting_type(setting):
-    """The click type of a ``reloc.settings.Setting`` (its range included)."""
+    """The click type of a ``reloc.localization.settings.Setting`` (its range included)."""
     if setting.kind is int:
         return click.IntRange(min=setting.low, max=setting.high)
     return FiniteFloatRange(min=setting.low, min_open=setting.low_open, max=setting.high)
@@ -70,7 +70,7 @@ query_scheduler_option = click.option(
 
 def matching_options(func):
     """The localization pipeline options shared by ``reloc query`` and ``reloc evaluate``:
-    ``--retrieval`` and one option per ``reloc.settings.QUERY_SETTINGS``."""
+    ``--retrieval`` and one option per ``reloc.localization.settings.QUERY_SETTINGS``."""
     options = [
         click.option("--retrieval", type=click.Choice(["index", "exact"]), default="index",
                      show_default=True,
@@ -84,7 +84,7 @@ def matching_options(func):
 
 def config_from_options(retrieval, **settings):
     """The ``LocalizeConfig`` of the ``matching_options`` values."""
-    from reloc.settings import config_from_settings
+    from reloc.localization.settings import config_from_settings
 
     return config_from_settings(settings, retrieval)
 
@@ -154,9 +154,9 @@ def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, feature
     """Build a map of SEQUENCE_DIR... (TUM RGB-D, 7-Scenes or ScanNet folders, one
     recording each, in one world frame) into one HDF5 file, or with --shards one file
     each into a folder."""
-    from reloc.build import build_map, build_shards, default_jobs, parse_range
-    from reloc.distributed import resolve_scheduler
-    from reloc.features import OrbConfig
+    from reloc.build.builder import build_map, build_shards, default_jobs, parse_range
+    from reloc.distributed.cluster import resolve_scheduler
+    from reloc.features.orb import OrbConfig
 
     ctx = click.get_current_context()
     if output is None and append_to is None:
@@ -263,8 +263,8 @@ def _poses_text(poses: dict) -> str:
 @verbosity_options
 def info_cmd(map_path, as_json):
     """Describe a map file, or a map set (a folder of maps or a NAME.mapset.json)."""
-    from reloc.mapdb import map_summary
-    from reloc.mapset import is_map_set, set_summary
+    from reloc.localization.mapset import is_map_set, set_summary
+    from reloc.mapfile.mapdb import map_summary
 
     if is_map_set(map_path):
         s = set_summary(map_path)

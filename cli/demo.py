@@ -26,9 +26,9 @@ from reloc.cli.main import cli, progress_bar
 def demo_cmd(out_dir, seed, frames, retrieval, as_json):
     """Synthesize a sequence, map it with every 5th frame held out, evaluate the held-out
     frames and write a report: the whole job on a fresh machine, no download."""
-    from reloc.demo import run_demo
-    from reloc.localize import LocalizeConfig
-    from reloc.report import summary_json
+    from reloc.evaluation.report import summary_json
+    from reloc.localization.localize import LocalizeConfig
+    from reloc.synth.demo import run_demo
 
     quiet = _quiet()
 

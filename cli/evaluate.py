@@ -15,7 +15,7 @@ from reloc.cli.commands import (
     verbosity_options,
 )
 from reloc.cli.main import FiniteFloatRange, cli, progress_bar
-from reloc.settings import QUERY_SETTINGS
+from reloc.localization.settings import QUERY_SETTINGS
 
 
 def _config_kwargs(kwargs: dict) -> dict:
@@ -94,10 +94,10 @@ def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, ca
                  as_json, no_plots, overwrite, jobs, scheduler, **kwargs):
     """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
     frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
-    from reloc.camera import resolve_camera
-    from reloc.distributed import connect, resolve_scheduler
-    from reloc.evaluation import evaluate
-    from reloc.report import check_report_dir, summary_json, write_report
+    from reloc.core.camera import resolve_camera
+    from reloc.distributed.cluster import connect, resolve_scheduler
+    from reloc.evaluation.evaluator import evaluate
+    from reloc.evaluation.report import check_report_dir, summary_json, write_report
 
     config = config_from_options(**_config_kwargs(kwargs))
     output = output or Path(f"reloc-report-{Path(sequence_dir).resolve().name}")

@@ -26,8 +26,8 @@ from collections.abc import Callable, Iterator
 import click
 
 from reloc._version import __version__
-from reloc.errors import RelocError
-from reloc.process import configure_process
+from reloc.core.errors import RelocError
+from reloc.core.process import configure_process
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1
@@ -283,7 +283,7 @@ def _on_sigterm(signum, frame):  # pragma: no cover - exercised in a subprocess
 def main() -> None:
     """The ``reloc`` entry point (also ``python -m reloc``)."""
     # before anything imports faiss (nothing in reloc.cli does at import time): passive
-    # OpenMP waits, so that faiss may search on every core (see reloc.process)
+    # OpenMP waits, so that faiss may search on every core (see reloc.core.process)
     state.process_warning = configure_process()
     # SIGTERM unwinds like Ctrl-C, so a build removes its partial map file
     with contextlib.suppress(ValueError, OSError, AttributeError):

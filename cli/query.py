@@ -20,8 +20,8 @@ from reloc.cli.commands import (
     verbosity_options,
 )
 from reloc.cli.main import EXIT_NO_MATCH, EXIT_OK, cli
-from reloc.errors import FormatError, ImageError, RelocError
-from reloc.images import IMAGE_SUFFIXES
+from reloc.core.errors import FormatError, ImageError, RelocError
+from reloc.io.images import IMAGE_SUFFIXES
 
 
 def iter_image_paths(images: tuple[str, ...], from_list: Path | None) -> Iterator[Path]:
@@ -130,8 +130,8 @@ def _remote_results(server: str, token_file: Path | None, settings: dict,
                     paths, jobs: int):
     """(path, answer dict or RelocError) from a running ``reloc serve``, in input order."""
     from reloc.cli.serve import read_token
-    from reloc.client import ServiceClient
-    from reloc.query import map_in_order
+    from reloc.localization.runner import map_in_order
+    from reloc.service.client import ServiceClient
 
     client = ServiceClient(server, token=read_token(token_file) if token_file else None)
 
@@ -178,7 +178,7 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
     Exit code for a single image: 0 localized, 3 no match found; 2 bad input.
     With several images: 0 when all were processed.
     """
-    from reloc.localize import STATUS_LOCALIZED, dumps_localization
+    from reloc.localization.localize import STATUS_LOCALIZED, dumps_localization
 
     ctx = click.get_current_context()
     if not images and from_list is None:
@@ -209,10 +209,9 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
     else:
         if token_file is not None:
             raise click.UsageError("--token-file goes with --server")
-        from reloc.camera import resolve_camera
-        from reloc.distributed import connect, resolve_scheduler
-        from reloc.mapset import load_map
-        from reloc.query import QueryRunner
+        from reloc.core.camera import resolve_camera
+        from reloc.distributed.cluster import connect, load_map, resolve_scheduler
+        from reloc.localization.runner import QueryRunner
 
         config = config_from_options(retrieval, **settings)
         cam = resolve_camera(camera) if camera else None
@@ -256,8 +255,8 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
             click.echo(format_human(d) + ("\n" if not single else ""))
         sys.stdout.flush()
     if draw and last is not None and runner is not None:
-        from reloc.draw import draw_matches
-        from reloc.mapset import MapSet
+        from reloc.evaluation.draw import draw_matches
+        from reloc.localization.mapset import MapSet
 
         owner = runner.localizer
         if isinstance(owner, MapSet):  # the best view's shard draws it

@@ -1,4 +1,4 @@
-"""``reloc serve``: the relocalization service (``reloc.serve``) on a map."""
+"""``reloc serve``: the relocalization service (``reloc.service.app``) on a map."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import click
 
 from reloc.cli.commands import _quiet, config_from_options, matching_options, verbosity_options
 from reloc.cli.main import FiniteFloatRange, cli
-from reloc.errors import RelocError
+from reloc.core.errors import RelocError
 
 SERVE_EXTRA_HINT = 'pip install "reloc[serve]"'
 
@@ -52,8 +52,8 @@ def _require_serve_extra() -> None:
 
 
 def _access_log(enabled: bool) -> None:
-    """JSON lines of ``reloc.serve.access`` on stderr, as they are (no level prefix)."""
-    log = logging.getLogger("reloc.serve.access")
+    """JSON lines of ``reloc.service.app.access`` on stderr, as they are (no level prefix)."""
+    log = logging.getLogger("reloc.service.app.access")
     log.propagate = False
     log.handlers[:] = []
     if enabled:
@@ -115,9 +115,9 @@ def serve_cmd(map_path, host, port, workers, in_process, queue, max_body_mb, tim
     config = config_from_options(retrieval, **settings)  # checked before the server starts
     if workers > 1:  # requests run side by side: one thread each (the same answers)
         config = dataclasses.replace(config, threads=1)
-    from reloc.camera import resolve_camera
-    from reloc.localize import load_localizer
-    from reloc.serve import ServeConfig, run_server
+    from reloc.core.camera import resolve_camera
+    from reloc.localization.localize import load_localizer
+    from reloc.service.app import ServeConfig, run_server
 
     cam = resolve_camera(camera) if camera else None
     serve_config = ServeConfig(workers=workers, queue=queue,

@@ -20,7 +20,7 @@ import logging
 from typing import TYPE_CHECKING, Any
 
 from reloc._version import __version__
-from reloc.errors import (
+from reloc.core.errors import (
     CameraError,
     EvaluationError,
     FormatError,
@@ -33,31 +33,34 @@ from reloc.errors import (
 )
 
 if TYPE_CHECKING:
-    from reloc.build import BuildReport, build_map
-    from reloc.camera import Camera
-    from reloc.client import ServiceClient
-    from reloc.evaluation import EvaluationResult, evaluate
-    from reloc.features import OrbConfig
-    from reloc.localize import (
+    from reloc.build.builder import BuildReport, build_map
+    from reloc.core.camera import Camera
+    from reloc.distributed.cluster import load_map
+    from reloc.evaluation.evaluator import EvaluationResult, evaluate
+    from reloc.features.orb import OrbConfig
+    from reloc.localization.entry import localize_image
+    from reloc.localization.localize import (
         Localization,
         LocalizeConfig,
         Localizer,
         load_localizer,
-        localize_image,
     )
-    from reloc.mapset import MapSet, load_map
+    from reloc.localization.mapset import MapSet
+    from reloc.service.client import ServiceClient
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
 _LAZY = {
-    "build_map": "reloc.build", "BuildReport": "reloc.build",
-    "load_localizer": "reloc.localize", "localize_image": "reloc.localize",
-    "Localizer": "reloc.localize", "LocalizeConfig": "reloc.localize",
-    "Localization": "reloc.localize",
-    "evaluate": "reloc.evaluation", "EvaluationResult": "reloc.evaluation",
-    "OrbConfig": "reloc.features", "Camera": "reloc.camera",
-    "ServiceClient": "reloc.client",
-    "MapSet": "reloc.mapset", "load_map": "reloc.mapset",
+    "build_map": "reloc.build.builder", "BuildReport": "reloc.build.builder",
+    "load_localizer": "reloc.localization.localize",
+    "localize_image": "reloc.localization.entry",
+    "Localizer": "reloc.localization.localize",
+    "LocalizeConfig": "reloc.localization.localize",
+    "Localization": "reloc.localization.localize",
+    "evaluate": "reloc.evaluation.evaluator", "EvaluationResult": "reloc.evaluation.evaluator",
+    "OrbConfig": "reloc.features.orb", "Camera": "reloc.core.camera",
+    "ServiceClient": "reloc.service.client",
+    "MapSet": "reloc.localization.mapset", "load_map": "reloc.distributed.cluster",
 }
 
 

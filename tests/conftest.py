@@ -43,8 +43,8 @@ def fr3_dir(shared_data: Path) -> Path:
 
 
 def _build(tmp_factory, seq: Path, name: str) -> Path:
-    from reloc.build import build_map
-    from reloc.index import DEFAULT_INDEX
+    from reloc.build.builder import build_map
+    from reloc.retrieval.index import DEFAULT_INDEX
 
     out = tmp_factory.mktemp("maps") / f"{name}.h5"
     build_map(seq, out, holdout_every=HOLDOUT_EVERY, holdout_offset=0, jobs=2,

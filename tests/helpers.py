@@ -155,9 +155,9 @@ def assert_usage_error(result: Result, *fragments: str) -> str:
 
 def fake_map_data(n_frames: int = 3, per_frame: int = 5, seed: int = 0):
     """A small, valid ``MapData`` with random content (no real images behind it)."""
-    from reloc.camera import PRESETS
-    from reloc.features import OrbConfig
-    from reloc.mapdb import Features, FrameTable, MapData
+    from reloc.core.camera import PRESETS
+    from reloc.features.orb import OrbConfig
+    from reloc.mapfile.mapdb import Features, FrameTable, MapData
 
     rng = np.random.default_rng(seed)
     n = n_frames * per_frame
@@ -187,7 +187,7 @@ def faiss_single_thread():
     """faiss' OpenMP threads spin: on a busy 2-core machine a 2-thread IVF search or build is
     up to ~75x slower than a 1-thread one. These tests are about errors, not speed."""
     try:
-        from reloc.index import get_num_threads, set_num_threads
+        from reloc.retrieval.index import get_num_threads, set_num_threads
     except ImportError:
         yield
         return
@@ -216,8 +216,8 @@ def as_format_version_1(src, dst) -> None:
 def as_format_version_2(src, dst):
     """The map ``src`` (any version) written as format version 2 at ``dst``: an ivf
     index as the faiss blob that version stored."""
-    from reloc.index import load_map_index
-    from reloc.mapdb import read_map, write_map
+    from reloc.mapfile.mapdb import read_map, write_map
+    from reloc.retrieval.index import load_map_index
 
     data = read_map(src)
     index = load_map_index(data)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import reloc
-from reloc.images import read_gray
-from reloc.tum import load_sequence
+from reloc.io.images import read_gray
+from reloc.io.tum import load_sequence
 
 
 @pytest.fixture(scope="module")

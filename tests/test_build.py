@@ -7,8 +7,8 @@ from click.testing import CliRunner
 from helpers import gt_pose_at, nearest_depth_file, tum_rows
 
 from reloc.cli.main import cli
-from reloc.mapdb import read_map
-from reloc.tum import load_sequence
+from reloc.io.tum import load_sequence
+from reloc.mapfile.mapdb import read_map
 
 
 def _build(args):
@@ -45,7 +45,7 @@ def test_frame_counts_match_the_lists(built):
 
 # The TUM calibration of the colour cameras (vision.in.tum.de, "Intrinsic Camera
 # Calibration of the Kinect"): fx fy cx cy, then k1 k2 p1 p2 k3. Typed here, not taken
-# from reloc.camera, so that the reference below shares nothing with the pipeline.
+# from reloc.core.camera, so that the reference below shares nothing with the pipeline.
 TUM_CALIBRATION = {
     "fr1": ((517.3, 516.5, 318.6, 255.3), (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
     "fr3": ((535.4, 539.2, 320.1, 247.6), (0.0, 0.0, 0.0, 0.0, 0.0)),
@@ -113,7 +113,7 @@ def test_build_summary_printed(tmp_path, fr3_dir):
 
 
 def test_jobs_give_identical_maps(tmp_path, fr3_dir):
-    from reloc.build import build_map
+    from reloc.build.builder import build_map
 
     a = build_map(fr3_dir, tmp_path / "a.h5", jobs=1, index="none")
     b = build_map(fr3_dir, tmp_path / "b.h5", jobs=2, index="none")
@@ -160,7 +160,7 @@ def test_world_points_equal_scipy_rotation_bitwise(fr1_dir, fr3_dir):
     """The workers rotate without scipy; the result is scipy's, bit for bit."""
     from scipy.spatial.transform import Rotation
 
-    from reloc._buildworker import camera_to_world
+    from reloc.features.frames import camera_to_world
 
     rng = np.random.default_rng(0)
     for seq_dir in (fr1_dir, fr3_dir):
@@ -179,16 +179,16 @@ def test_worker_task_imports_neither_scipy_nor_h5py(tmp_path, fr1_dir):
     import subprocess
     import sys
 
-    from reloc.build import frame_spec
-    from reloc.camera import resolve_camera
-    from reloc.features import OrbConfig
+    from reloc.build.builder import frame_spec
+    from reloc.core.camera import resolve_camera
+    from reloc.features.orb import OrbConfig
 
     seq = load_sequence(fr1_dir)
     frame = next(f for f in seq.frames if f.depth and f.t_world_cam is not None)
     task = tmp_path / "task.pkl"
     task.write_bytes(pickle.dumps((seq.root, resolve_camera(None, seq.root), OrbConfig(),
                                    [frame_spec(frame)])))
-    code = ("import pickle, sys; from reloc._buildworker import run_chunk; "
+    code = ("import pickle, sys; from reloc.features.frames import run_chunk; "
             f"out = run_chunk(*pickle.load(open({str(task)!r}, 'rb'))); "
             "print(len(out[0].descriptors), "
             "sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'h5py', 'faiss'}))")
@@ -201,8 +201,8 @@ def test_worker_task_imports_neither_scipy_nor_h5py(tmp_path, fr1_dir):
 def test_error_in_a_worker_is_the_error_of_jobs_1(tmp_path, fr1_dir):
     from helpers import make_mini_sequence
 
-    from reloc.build import build_map
-    from reloc.errors import ImageError
+    from reloc.build.builder import build_map
+    from reloc.core.errors import ImageError
 
     s = make_mini_sequence(fr1_dir, tmp_path / "rgbd_dataset_freiburg1_mini", n_frames=6)
     bad = s.root / s.depth[3]

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from reloc.camera import PRESETS, load_camera_yaml, parse_camera_yaml, resolve_camera
-from reloc.errors import CameraError, FormatError
+from reloc.core.camera import PRESETS, load_camera_yaml, parse_camera_yaml, resolve_camera
+from reloc.core.errors import CameraError, FormatError
 
 YAML = """%YAML:1.0
 Camera.fx: 517.306408

@@ -20,8 +20,8 @@ from helpers import (  # noqa: F401 - faiss_single_thread is an autouse fixture
 )
 
 from reloc.cli.main import cli
-from reloc.index_kinds import INDEX_KINDS, canonical_index_kind
-from reloc.process import configure_process
+from reloc.core.process import configure_process
+from reloc.retrieval.index_kinds import INDEX_KINDS, canonical_index_kind
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def flat_map(tmp_path_factory, fr1_dir):
     """A 6-frame fr1 sequence and its map with a flat index."""
-    from reloc.build import build_map
+    from reloc.build.builder import build_map
 
     root = tmp_path_factory.mktemp("cli")
     s = make_mini_sequence(fr1_dir, root / "rgbd_dataset_freiburg1_mini", n_frames=6)
@@ -65,9 +65,9 @@ def test_index_choice_rejects_old_name_before_any_work(tmp_path):
 
 
 def test_index_names_have_one_source():
-    import reloc.index
+    import reloc.retrieval.index
 
-    assert reloc.index.INDEX_KINDS is INDEX_KINDS
+    assert reloc.retrieval.index.INDEX_KINDS is INDEX_KINDS
     choice = next(p for p in cli.commands["build-map"].params if p.name == "index_kind").type
     assert tuple(choice.choices) == ("none", *INDEX_KINDS)
     assert canonical_index_kind("exact") == "flat" and canonical_index_kind("ivf") == "ivf"
@@ -116,7 +116,7 @@ def test_query_verbose_and_quiet(flat_map, restore_logging):
 
 
 def test_map_written_with_old_index_kind_exact_loads_and_queries(flat_map, tmp_path):
-    from reloc.mapdb import read_map, write_map
+    from reloc.mapfile.mapdb import read_map, write_map
 
     s, m = flat_map
     data = read_map(m)
@@ -150,7 +150,8 @@ def _python(code: str, **env: str) -> subprocess.CompletedProcess:
 
 
 def test_importing_the_library_leaves_the_environment_alone():
-    out = _python("import os, reloc.index, reloc.localize, reloc.build, reloc.evaluation\n"
+    out = _python("import os, reloc.retrieval.index, reloc.localization.localize, "
+                  "reloc.build.builder, reloc.evaluation.evaluator\n"
                   "print(os.environ.get('OMP_WAIT_POLICY'))")
     assert out.stdout.split() == ["None"]
 
@@ -188,7 +189,7 @@ def test_benchmarks_configure_the_process_like_the_cli():
 
 
 def test_configure_process_shortens_the_gil_switch_interval_once():
-    out = _python("import sys\nfrom reloc.process import configure_process\n"
+    out = _python("import sys\nfrom reloc.core.process import configure_process\n"
                   "configure_process()\nprint(sys.getswitchinterval())\n"
                   "sys.setswitchinterval(0.01)\nconfigure_process()\n"
                   "print(sys.getswitchinterval())")

@@ -7,8 +7,8 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from reloc.demo import DEMO_MARKER, _ordinal, _prepare_demo_dir, run_demo
-from reloc.errors import EvaluationError
+from reloc.core.errors import EvaluationError
+from reloc.synth.demo import DEMO_MARKER, _ordinal, _prepare_demo_dir, run_demo
 
 
 def test_cli_demo(tmp_path):

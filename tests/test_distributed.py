@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from helpers import assert_one_line_error, run_cli
 
-from reloc.build import build_map, build_shards
-from reloc.evaluation import evaluate
-from reloc.images import read_gray
-from reloc.localize import LocalizeConfig, QueryInput, load_localizer
-from reloc.mapdb import read_map
-from reloc.mapset import load_map_set, write_manifest
-from reloc.tum import load_sequence
+from reloc.build.builder import build_map, build_shards
+from reloc.evaluation.evaluator import evaluate
+from reloc.io.images import read_gray
+from reloc.io.tum import load_sequence
+from reloc.localization.localize import LocalizeConfig, QueryInput, load_localizer
+from reloc.localization.mapset import load_map_set, write_manifest
+from reloc.mapfile.mapdb import read_map
 
 distributed = pytest.importorskip("distributed") if not os.environ.get("CI") else \
     __import__("distributed")  # the test extra installs it: never skipped in CI
@@ -134,7 +134,7 @@ def _answers(localizer, seq_dir, frames):
 
 
 def test_query_on_workers_equals_the_local_answer(client, fr1_map, fr1_dir, tmp_path):
-    from reloc.distributed import shard_client
+    from reloc.distributed.cluster import shard_client
 
     local = load_localizer(fr1_map)
     seq = load_sequence(fr1_dir)
@@ -163,8 +163,8 @@ def test_query_on_workers_equals_the_local_answer(client, fr1_map, fr1_dir, tmp_
 
 def test_two_shards_on_workers_answer_from_the_right_shard(client, fr1_map, fr1_dir,
                                                            synth_dir, tmp_path, monkeypatch):
-    from reloc.distributed import shard_client
-    from reloc.errors import SchedulerError
+    from reloc.core.errors import SchedulerError
+    from reloc.distributed.cluster import shard_client
 
     synth = build_map(synth_dir, tmp_path / "synth.h5", jobs=1)
     local = load_localizer(fr1_map)
@@ -173,7 +173,7 @@ def test_two_shards_on_workers_answer_from_the_right_shard(client, fr1_map, fr1_
         raise AssertionError("the client read a shard")
 
     with monkeypatch.context() as m:  # only the workers open the shard files
-        m.setattr("reloc.mapdb.read_map", no_reading_here)
+        m.setattr("reloc.mapfile.mapdb.read_map", no_reading_here)
         remote = shard_client(write_manifest(tmp_path / "two.mapset.json",
                                              [synth.path, fr1_map]), client)
     assert remote.data.n_frames == synth.n_mapped + local.data.n_frames
@@ -258,7 +258,7 @@ def test_error_on_a_worker_is_the_error_of_the_local_build(client, fr1_dir, tmp_
     import cv2
     from helpers import make_mini_sequence
 
-    from reloc.errors import ImageError
+    from reloc.core.errors import ImageError
 
     s = make_mini_sequence(fr1_dir, tmp_path / "rgbd_dataset_freiburg1_mini", n_frames=6)
     bad = s.root / s.depth[3]

@@ -28,7 +28,7 @@ from helpers import (  # noqa: F401 - faiss_single_thread is an autouse fixture
     write_png,
 )
 
-from reloc.errors import (
+from reloc.core.errors import (
     CameraError,
     FormatError,
     ImageError,
@@ -52,7 +52,7 @@ def seq(tmp_path, fr1_dir):
 @pytest.fixture(scope="module")
 def mini(tmp_path_factory, fr1_dir):
     """A 6-frame sequence and its map (queries against it take ~50 ms)."""
-    from reloc.build import build_map
+    from reloc.build.builder import build_map
 
     root = tmp_path_factory.mktemp("mini")
     s = make_mini_sequence(fr1_dir, root / SEQ_NAME, n_frames=6)
@@ -106,7 +106,7 @@ def test_error_str_format():
 
 
 def test_library_raises_and_prints_nothing(tmp_path, capsys):
-    from reloc.tum import load_sequence
+    from reloc.io.tum import load_sequence
 
     with pytest.raises(SequenceError, match="not found"):
         load_sequence(tmp_path / "nope")
@@ -114,8 +114,8 @@ def test_library_raises_and_prints_nothing(tmp_path, capsys):
 
 
 def test_library_rejects_invalid_option_values_with_value_error(tmp_path):
-    from reloc.build import build_map
-    from reloc.localize import LocalizeConfig
+    from reloc.build.builder import build_map
+    from reloc.localization.localize import LocalizeConfig
 
     with pytest.raises(ValueError):
         build_map(tmp_path, tmp_path / "m.h5", holdout_every=5, holdout_offset=5)
@@ -145,12 +145,12 @@ def test_debug_shows_traceback_wherever_given(tmp_path, monkeypatch, where):
 
 
 def test_unexpected_error_is_one_line_with_debug_hint(monkeypatch, tmp_path):
-    import reloc.mapdb
+    import reloc.mapfile.mapdb
 
     def boom(path):
         raise RuntimeError("something broke\nover two lines")
 
-    monkeypatch.setattr(reloc.mapdb, "map_summary", boom)
+    monkeypatch.setattr(reloc.mapfile.mapdb, "map_summary", boom)
     r = run_cli("info", tmp_path / "m.h5")
     err = assert_error(r, 1)
     assert err.strip() == ("reloc: internal error: RuntimeError: something broke over two "
@@ -160,12 +160,12 @@ def test_unexpected_error_is_one_line_with_debug_hint(monkeypatch, tmp_path):
 
 
 def test_keyboard_interrupt_exits_130(monkeypatch, tmp_path):
-    import reloc.mapdb
+    import reloc.mapfile.mapdb
 
     def interrupted(path):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(reloc.mapdb, "map_summary", interrupted)
+    monkeypatch.setattr(reloc.mapfile.mapdb, "map_summary", interrupted)
     r = run_cli("info", tmp_path / "m.h5")
     err = assert_error(r, 130)
     assert err.strip() == "reloc: interrupted"
@@ -257,7 +257,7 @@ def test_quaternion_far_from_unit_is_rejected(seq, out):
 
 
 def test_quaternion_near_unit_is_normalised():
-    from reloc.tum import read_trajectory
+    from reloc.io.tum import read_trajectory
 
     traj = read_trajectory(io.StringIO("# c\n1.0 0 0 0 0 0 0 1.004\n2.0 0 0 0 0.6 0 0 0.8\n"))
     np.testing.assert_allclose(np.linalg.norm(traj.quats_xyzw, axis=1), 1.0, atol=1e-12)
@@ -389,7 +389,7 @@ def test_build_with_wrong_colour_size(seq, out):
 
 
 def test_build_with_all_zero_depth_and_a_featureless_frame(seq, out):
-    from reloc.mapdb import read_map
+    from reloc.mapfile.mapdb import read_map
 
     write_png(seq.root / seq.depth[0], np.zeros((480, 640), np.uint16))
     write_png(seq.root / seq.rgb[1], np.full((480, 640, 3), 255, np.uint8))
@@ -553,7 +553,7 @@ def test_camera_file_bad_formats(seq, out, tmp_path, text, where, message):
 
 
 def test_camera_file_orb_slam3_builds_a_map(seq, out, tmp_path):
-    from reloc.mapdb import map_summary
+    from reloc.mapfile.mapdb import map_summary
 
     yaml = tmp_path / "orbslam3.yaml"
     yaml.write_text('%YAML:1.0\nFile.version: "1.0"\nCamera.type: "PinHole"\n'
@@ -839,8 +839,8 @@ def junk_images(tmp_path_factory) -> list[Path]:
 def _with_default_index(src: Path, dst: Path) -> Path:
     """The map, or a copy of it with the default retrieval index stored if it has none
     (building one at every query would take a while)."""
-    from reloc.index import DEFAULT_INDEX, build_index, get_num_threads, set_num_threads
-    from reloc.mapdb import read_map, write_map
+    from reloc.mapfile.mapdb import read_map, write_map
+    from reloc.retrieval.index import DEFAULT_INDEX, build_index, get_num_threads, set_num_threads
 
     data = read_map(src)
     if data.index_kind == DEFAULT_INDEX and data.index_blob is not None:

@@ -14,11 +14,11 @@ import pytest
 from click.testing import CliRunner
 from helpers import gt_pose_at, nearest_depth_file, tum_rows
 
-from reloc.errors import EvaluationError
-from reloc.evaluation import evaluate, select_queries
-from reloc.localize import LocalizeConfig
-from reloc.report import MARKER, PLOTS, write_report
-from reloc.tum import interpolate_poses, load_sequence, read_trajectory
+from reloc.core.errors import EvaluationError
+from reloc.evaluation.evaluator import evaluate, select_queries
+from reloc.evaluation.report import MARKER, PLOTS, write_report
+from reloc.io.tum import interpolate_poses, load_sequence, read_trajectory
+from reloc.localization.localize import LocalizeConfig
 
 SUMMARY_KEYS = {
     "n_queries", "n_localized", "n_no_match", "n_false_accepts", "recall_at_1",
@@ -32,9 +32,9 @@ REPORT_FILES = {"summary.json", "per_query.csv", "per_query.jsonl", "estimated.t
 
 
 def _retrieval() -> str:
-    """The default (index) retrieval once reloc.index exists; exact until then."""
+    """The default (index) retrieval once reloc.retrieval.index exists; exact until then."""
     try:
-        import reloc.index  # noqa: F401
+        import reloc.retrieval.index  # noqa: F401
     except ImportError:
         return "exact"
     return "index"
@@ -50,7 +50,7 @@ FR1_EVERY = 1 if RETRIEVAL == "index" else 3
 def fr1_localizer(fr1_map):
     """One Localizer for the fr1 tests: the session maps store no index, so loading one
     for index retrieval trains the index in memory (seconds); do that once."""
-    from reloc.localize import load_localizer
+    from reloc.localization.localize import load_localizer
 
     return load_localizer(fr1_map, CONFIG)
 
@@ -287,7 +287,7 @@ def test_negatives_fr3_against_fr1(tmp_path, fr1_dir, fr3_dir, fr1_localizer):
 def test_other_folder_queries_every_frame_not_in_the_map(tmp_path, fr3_dir, fr3_map):
     """A folder that is not the map's (another name and place, same recording's files):
     the queries are its frames with ground truth whose timestamps are not mapped."""
-    from reloc.mapdb import read_map
+    from reloc.mapfile.mapdb import read_map
 
     other = tmp_path / "teddy_copy"
     other.mkdir()
@@ -320,7 +320,7 @@ def test_bad_inputs(tmp_path, fr3_dir, fr3_map):
 
 
 def test_report_folder_rules(tmp_path, fr1_report, monkeypatch):
-    import reloc.report as report
+    import reloc.evaluation.report as report
 
     result, _ = fr1_report
     foreign = tmp_path / "foreign"

@@ -29,7 +29,7 @@ from helpers import (  # noqa: F401 - faiss_single_thread is an autouse fixture
     stderr_of,
 )
 
-from reloc.errors import MapError
+from reloc.core.errors import MapError
 
 SEQ_NAME = "rgbd_dataset_freiburg1_mini"
 posix_only = pytest.mark.skipif(not Path("/proc/self/stat").exists(),
@@ -38,7 +38,7 @@ posix_only = pytest.mark.skipif(not Path("/proc/self/stat").exists(),
 
 @pytest.fixture(scope="module")
 def mini(tmp_path_factory, fr1_dir):
-    from reloc.build import build_map
+    from reloc.build.builder import build_map
 
     root = tmp_path_factory.mktemp("faults")
     s = make_mini_sequence(fr1_dir, root / SEQ_NAME, n_frames=4)
@@ -270,7 +270,7 @@ def test_read_only_output_folder(mini, tmp_path, monkeypatch):
 
 
 def test_permission_denied_creating_the_file(mini, tmp_path, monkeypatch):
-    import reloc.mapdb
+    import reloc.mapfile.mapdb
 
     s, _ = mini
     target = tmp_path / "map.h5"
@@ -281,7 +281,7 @@ def test_permission_denied_creating_the_file(mini, tmp_path, monkeypatch):
             raise PermissionError(errno.EACCES, "Permission denied", str(name))
         return real(name, mode, *args, **kwargs)
 
-    monkeypatch.setattr(reloc.mapdb.h5py, "File", file)
+    monkeypatch.setattr(reloc.mapfile.mapdb.h5py, "File", file)
     assert_one_line_error(_build(s, target), str(target), "Permission denied")
     assert not target.exists() and partials(target) == []
 
@@ -289,7 +289,7 @@ def test_permission_denied_creating_the_file(mini, tmp_path, monkeypatch):
 def test_library_write_map_raises_map_error(tmp_path, monkeypatch):
     from helpers import fake_map_data
 
-    from reloc.mapdb import write_map
+    from reloc.mapfile.mapdb import write_map
 
     _fail_on_nth_dataset(monkeypatch, 3, OSError(errno.ENOSPC, "No space left on device"))
     with pytest.raises(MapError, match="No space left on device"):
@@ -326,7 +326,7 @@ def test_concurrent_queries_share_one_map(mini):
 
 def test_map_replaced_while_a_reader_has_it_open(mini, tmp_path):
     """--overwrite renames a new file over the map: an open reader keeps the old one."""
-    from reloc.mapdb import read_map
+    from reloc.mapfile.mapdb import read_map
 
     s, m = mini
     target = tmp_path / "map.h5"
@@ -379,15 +379,15 @@ def test_python_dash_m_reloc_works():
 
 
 def test_decoder_messages_stay_off_stderr_across_threads(tmp_path, capfd):
-    """libpng prints on file descriptor 2; reloc.images catches that (so the CLI's error is
+    """libpng prints on file descriptor 2; reloc.io.images catches that (so the CLI's error is
     one line) without losing fd 2 when several threads decode at once."""
     from concurrent.futures import ThreadPoolExecutor
 
     import cv2
     import numpy as np
 
-    from reloc.errors import ImageError
-    from reloc.images import read_gray
+    from reloc.core.errors import ImageError
+    from reloc.io.images import read_gray
 
     rng = np.random.default_rng(3)
     good = tmp_path / "good.png"

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from reloc.features import OrbConfig, _ic_angles, extract, level_shares
-from reloc.images import read_gray
+from reloc.features.orb import OrbConfig, _ic_angles, extract, level_shares
+from reloc.io.images import read_gray
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,7 @@ def test_configs_of_old_maps_keep_opencvs_detector():
 def test_two_threads_extract_the_same_features(images):
     """threads=2 (fine and coarse pyramid levels side by side) changes nothing, and the
     keypoint array built from the detector's own arrays equals OpenCV's KeyPoint list."""
-    import reloc.features as F
+    import reloc.features.orb as F
 
     cfg = OrbConfig()
     for img in images:
@@ -97,8 +97,8 @@ def test_overlapped_then_sees_every_row_once_in_order(images, monkeypatch):
     level, taken by both threads) and on the coarse half: the results, in order, cover
     every row once, as one call over all rows would; from a pool thread (where
     ``background`` runs inline) it finishes too."""
-    import reloc.features as F
-    from reloc.workers import background
+    import reloc.features.orb as F
+    from reloc.core.workers import background
 
     monkeypatch.setattr(F, "THEN_CHUNK", 16)
     cfg = OrbConfig()
@@ -121,8 +121,8 @@ def test_compiled_corners_equal_their_numpy_twins(images, monkeypatch):
     extraction with the kernels (scores, spread, orientation moments) gives the very
     keypoints and descriptors of its numpy twin, on real frames, a blurred one (where
     the weak threshold takes over) and another config."""
-    import reloc.features as F
-    from reloc import kernels
+    import reloc.features.orb as F
+    from reloc.core import kernels
 
     assert kernels.enabled(), "numba is part of the test extra"
     for img in images[:3]:
@@ -148,7 +148,7 @@ def test_compiled_corners_equal_their_numpy_twins(images, monkeypatch):
 def test_levels_described_alone_give_opencvs_descriptors(images):
     """Each level described on its own (``_DescriptorPyramid``, as the two threads do)
     gives the descriptors of one ``cv2.ORB.compute`` over all levels."""
-    import reloc.features as F
+    import reloc.features.orb as F
 
     cfg = OrbConfig()
     for img in images:

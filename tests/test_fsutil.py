@@ -1,4 +1,4 @@
-"""reloc.fsutil.swap_into_place: the target is always either the old or the new folder."""
+"""reloc.core.fsutil.swap_into_place: the target is always either the old or the new folder."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from reloc.fsutil import swap_into_place
+from reloc.core.fsutil import swap_into_place
 
 
 def _folder(path: Path, **files: str) -> Path:

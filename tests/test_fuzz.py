@@ -22,11 +22,18 @@ from helpers import fake_map_data
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from reloc.camera import Camera, parse_camera_yaml
-from reloc.errors import CameraError, FormatError, ImageError, MapError, RelocError, SequenceError
-from reloc.images import read_depth, read_gray
-from reloc.mapdb import read_map, write_map
-from reloc.tum import TIME_EPS_S, load_sequence, read_file_list, read_trajectory
+from reloc.core.camera import Camera, parse_camera_yaml
+from reloc.core.errors import (
+    CameraError,
+    FormatError,
+    ImageError,
+    MapError,
+    RelocError,
+    SequenceError,
+)
+from reloc.io.images import read_depth, read_gray
+from reloc.io.tum import TIME_EPS_S, load_sequence, read_file_list, read_trajectory
+from reloc.mapfile.mapdb import read_map, write_map
 
 # RELOC_FUZZ_SCALE=20 for a deeper run; no example database in the repository
 _SCALE = float(os.environ.get("RELOC_FUZZ_SCALE", "1"))

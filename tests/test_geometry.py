@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from reloc.features import OrbConfig, extract
-from reloc.geometry import (
+from reloc.core.geometry import (
     cam_from_world_to_tum,
     essential_pose,
     homography_pose,
@@ -18,6 +17,7 @@ from reloc.geometry import (
     rotation_error_deg,
     solve_pnp,
 )
+from reloc.features.orb import OrbConfig, extract
 
 K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
 
@@ -200,7 +200,7 @@ def test_pose_errors_vectorised():
 
 
 def test_matrix_quaternion_round_trip_against_scipy():
-    from reloc.geometry import axis_angle, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+    from reloc.core.geometry import axis_angle, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
     rng = np.random.default_rng(5)
     rots = Rotation.random(500, random_state=rng)
@@ -226,7 +226,7 @@ def test_matrix_quaternion_round_trip_against_scipy():
 def test_refine_pose_jacobian_and_convergence():
     """Gauss-Newton from a pose 5 cm / 2 deg off reaches the true pose within the noise,
     ignores gross outliers, and its covariance matches the scatter of repeated trials."""
-    from reloc.geometry import cam_from_world_to_tum, refine_pose
+    from reloc.core.geometry import cam_from_world_to_tum, refine_pose
 
     rng = np.random.default_rng(2)
     R0 = Rotation.from_rotvec([0.05, -0.1, 0.02]).as_matrix()
@@ -255,7 +255,7 @@ def test_refine_pose_jacobian_and_convergence():
 def test_refine_pose_scales_residuals_by_sigma():
     """A point with sigma 4 px and a 6 px residual is an inlier at chi2 9 (6/4 < 3), one
     with sigma 1 px is not."""
-    from reloc.geometry import refine_pose
+    from reloc.core.geometry import refine_pose
 
     rng = np.random.default_rng(0)
     X = rng.uniform([-1, -1, 2], [1, 1, 4], (60, 3))
@@ -273,8 +273,8 @@ def test_refine_pose_compiled_equals_numpy(monkeypatch):
     """The compiled Gauss-Newton loop (normal equations, Cholesky step, rotation update)
     and the numpy one refine to the same pose (to rounding) with the same inliers, with
     weights, sigmas and outliers; so does the PnP refinement."""
-    from reloc import kernels
-    from reloc.geometry import refine_pose
+    from reloc.core import kernels
+    from reloc.core.geometry import refine_pose
 
     assert kernels.enabled(), "numba is part of the test extra"
     rng = np.random.default_rng(5)

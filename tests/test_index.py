@@ -1,4 +1,4 @@
-"""Tests of reloc.index: flat (exact) and ivf k-NN, serialization, errors and the per-frame vote.
+"""Tests of reloc.retrieval.index: flat (exact) and ivf k-NN, serialization, errors, the vote.
 
 Self-contained: synthetic random descriptors only (no map, no data folder).
 """
@@ -9,8 +9,8 @@ import faiss
 import numpy as np
 import pytest
 
-from reloc.errors import MapError
-from reloc.index import (
+from reloc.core.errors import MapError
+from reloc.retrieval.index import (
     DEFAULT_INDEX,
     INDEX_KINDS,
     MISSING_DISTANCE,
@@ -286,8 +286,8 @@ def test_compiled_vote_counts_equal_frame_votes(monkeypatch):
     """The compiled vote count (``frame_vote_counts``) equals ``frame_votes``' votes on
     the hand-made lists, on random lists with ties, repeated frames and missing
     neighbours, and for other ratios and distances; without numba it is frame_votes."""
-    from reloc import kernels
-    from reloc.index import frame_vote_counts
+    from reloc.core import kernels
+    from reloc.retrieval.index import frame_vote_counts
 
     assert kernels.enabled(), "numba is part of the test extra"
     dist, rows, ff = _example()
@@ -397,7 +397,7 @@ def test_ivf_scan_kernel_equals_numpy_twin_and_brute_force(clustered, monkeypatc
     monkeypatch.setenv("RELOC_KERNELS", "numpy")
     twin = idx.search(queries, 8)
     monkeypatch.delenv("RELOC_KERNELS")
-    from reloc import kernels
+    from reloc.core import kernels
 
     if kernels.enabled():
         for a, b in zip(idx.search(queries, 8), twin, strict=True):

@@ -1,4 +1,4 @@
-"""Other dataset layouts (reloc.layouts): 7-Scenes, ScanNet, ICL-NUIM in TUM layout.
+"""Other dataset layouts (reloc.io.layouts): 7-Scenes, ScanNet, ICL-NUIM in TUM layout.
 
 Synthetic folders (``reloc synth --layout``) of one scene (seed 0): unit tests of the
 readers and of the depth registration, then map -> evaluate end to end against the
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from helpers import assert_one_line_error, run_cli
 
-from reloc.camera import PRESETS, Camera, DepthCamera, parse_camera_yaml
-from reloc.errors import FormatError, SequenceError
-from reloc.geometry import matrix_to_pose_tum, pose_tum_to_matrix
-from reloc.layouts import (
+from reloc.core.camera import PRESETS, Camera, DepthCamera, parse_camera_yaml
+from reloc.core.errors import FormatError, SequenceError
+from reloc.core.geometry import matrix_to_pose_tum, pose_tum_to_matrix
+from reloc.io.layouts import (
     INVALID_POSE,
     detect_layout,
     open_recording,
@@ -232,7 +232,7 @@ def test_camera_file_depth_keys_round_trip():
 
 def test_seven_scenes_end_to_end(seven_dir, seven_map, tmp_path, capsys):
     """build-map SCENE maps the train split, evaluate SCENE queries the test split."""
-    from reloc.mapdb import read_map
+    from reloc.mapfile.mapdb import read_map
 
     data = read_map(seven_map, load_index=False)
     assert data.n_frames == N_7SCENES - N_7SCENES // 4
@@ -314,8 +314,8 @@ def test_query_camera_across_layouts(seven_map, scannet_dir, tmp_path):
 def test_icl_nuim_tum_layout(tmp_path):
     """ICL-NUIM's TUM-format release: integer frame numbers as timestamps and file names,
     depth 5000 per metre, groundtruth.txt at the frame times; it reads as TUM today."""
+    from reloc.io.tum import read_file_list, write_trajectory
     from reloc.synth import synthesize_sequence
-    from reloc.tum import read_file_list, write_trajectory
 
     src = tmp_path / "src"
     info = synthesize_sequence(src, n_frames=15, seed=0)

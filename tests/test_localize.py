@@ -8,7 +8,7 @@ import pytest
 from click.testing import CliRunner
 
 from reloc.cli.main import cli
-from reloc.mapdb import read_map
+from reloc.mapfile.mapdb import read_map
 
 RETRIEVAL = "index"
 
@@ -121,9 +121,9 @@ def test_two_threads_give_the_same_answers(fr1_map, fr1_dir):
     """threads=2 (ORB levels, their index search and votes counted per chunk, the search
     by projection and the first candidate's two-view geometry shared with pool threads)
     answers exactly as one thread does."""
-    from reloc.images import read_gray
-    from reloc.localize import LocalizeConfig, QueryInput, load_localizer
-    from reloc.tum import load_sequence
+    from reloc.io.images import read_gray
+    from reloc.io.tum import load_sequence
+    from reloc.localization.localize import LocalizeConfig, QueryInput, load_localizer
 
     one = load_localizer(fr1_map, LocalizeConfig(threads=1))
     two = load_localizer(fr1_map, LocalizeConfig(threads=2))
@@ -146,8 +146,8 @@ def test_maps_of_format_1_and_2_give_the_same_answers(fr1_map, fr1_dir, tmp_path
     (its index scanned by reloc's kernel, depth derived from the world points)."""
     from helpers import as_format_version_1, as_format_version_2
 
-    from reloc.images import read_gray
-    from reloc.localize import Localizer, QueryInput
+    from reloc.io.images import read_gray
+    from reloc.localization.localize import Localizer, QueryInput
 
     v2 = as_format_version_2(fr1_map, tmp_path / "v2.h5")
     v1 = tmp_path / "v1.h5"

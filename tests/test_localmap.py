@@ -1,4 +1,4 @@
-"""Verification against the local map (reloc.localmap) on the shared fr1 map, with the
+"""Verification against the local map (reloc.localization.localmap) on the shared fr1 map, with the
 ground-truth poses as the reference."""
 
 from __future__ import annotations
@@ -8,16 +8,16 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from reloc import localmap
-from reloc.geometry import (
+from reloc.core.geometry import (
     cam_from_world,
     cam_from_world_to_tum,
     pose_errors,
     reprojection_errors_px,
 )
-from reloc.images import read_gray
-from reloc.localize import LocalizeConfig, load_localizer
-from reloc.tum import load_sequence
+from reloc.io.images import read_gray
+from reloc.io.tum import load_sequence
+from reloc.localization import localmap
+from reloc.localization.localize import LocalizeConfig, load_localizer
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +124,7 @@ def test_best_reprojecting_keeps_the_closest_map_point(setup):
 @pytest.mark.parametrize("radius_px", [3.0, 10.0])
 def test_compiled_search_equals_numpy(setup, monkeypatch, radius_px):
     """The numba kernel and its numpy twin find the same matches, in the same order."""
-    from reloc import kernels
+    from reloc.core import kernels
 
     assert kernels.enabled(), "numba is part of the test extra"
     loc, feats, gt = setup
@@ -141,7 +141,7 @@ def test_compiled_search_equals_numpy(setup, monkeypatch, radius_px):
 def test_compiled_best_reprojecting_equals_numpy(setup, monkeypatch):
     """The numba choice of the best reprojecting match per query keypoint equals numpy's,
     on matches found in several views (so that keypoints have several candidates)."""
-    from reloc import kernels
+    from reloc.core import kernels
 
     assert kernels.enabled(), "numba is part of the test extra"
     loc, feats, gt = setup

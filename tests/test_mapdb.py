@@ -3,17 +3,17 @@
 import numpy as np
 import pytest
 
-from reloc.camera import PRESETS
-from reloc.errors import MapError
-from reloc.features import OrbConfig
-from reloc.mapdb import Features, FrameTable, MapData, read_map, write_map
+from reloc.core.camera import PRESETS
+from reloc.core.errors import MapError
+from reloc.features.orb import OrbConfig
+from reloc.mapfile.mapdb import Features, FrameTable, MapData, read_map, write_map
 
 
 def _fake_map(n_frames=3, per_frame=5, seed=0, orb_keypoints=False) -> MapData:
     """Random content, geometrically consistent: the world points are the camera points
     moved by the frame's pose, depth their z (NaN rows where no depth). orb_keypoints:
     integer octaves and the size ORB gives each (the compact keypoint columns)."""
-    from reloc.geometry import quats_xyzw_to_matrices
+    from reloc.core.geometry import quats_xyzw_to_matrices
 
     rng = np.random.default_rng(seed)
     n = n_frames * per_frame
@@ -129,7 +129,7 @@ def test_arrays_are_read_only_maps_of_the_file_unless_asked(tmp_path):
 def test_chunked_datasets_are_read_not_mapped(tmp_path):
     import h5py
 
-    from reloc.mapdb import _array
+    from reloc.mapfile.mapdb import _array
 
     path = tmp_path / "c.h5"
     with h5py.File(path, "w") as h5:
@@ -201,7 +201,7 @@ def test_validate_rejects_inconsistent_arrays(tmp_path):
 def test_seal_hashes_64mib_blocks_and_still_reads_plain_sha256_seals(tmp_path, monkeypatch):
     import hashlib
 
-    from reloc import mapdb
+    from reloc.mapfile import mapdb
 
     # small blocks, so that a small map has several (and a partial last one)
     monkeypatch.setattr(mapdb, "_HASH_BLOCK", 4096)
@@ -243,7 +243,7 @@ def _flip(path, offset):
 
 def test_version_3_checks_small_parts_on_open_and_bulk_blocks_on_first_read(tmp_path,
                                                                             monkeypatch):
-    from reloc import mapdb
+    from reloc.mapfile import mapdb
 
     monkeypatch.setattr(mapdb, "EAGER_CHECK_BYTES", 0)  # every map counts as big
     data = _fake_map(n_frames=4, per_frame=3000, orb_keypoints=True)
@@ -279,8 +279,8 @@ def test_version_3_checks_small_parts_on_open_and_bulk_blocks_on_first_read(tmp_
 
 
 def test_version_3_index_scan_checks_the_lists_it_reads(tmp_path, monkeypatch):
-    from reloc import mapdb
-    from reloc.index import build_index, load_map_index, store_index
+    from reloc.mapfile import mapdb
+    from reloc.retrieval.index import build_index, load_map_index, store_index
 
     monkeypatch.setattr(mapdb, "EAGER_CHECK_BYTES", 0)
     data = _fake_map(n_frames=4, per_frame=3000)
@@ -299,7 +299,7 @@ def test_version_3_index_scan_checks_the_lists_it_reads(tmp_path, monkeypatch):
 
 
 def test_block_checksums_compiled_numpy_and_streamed_agree_and_catch_one_bit(monkeypatch):
-    from reloc import maparrays
+    from reloc.mapfile import maparrays
 
     rng = np.random.default_rng(3)
     data = rng.integers(0, 256, 10 * 4096 + 1000, dtype=np.uint8)  # a partial last block

@@ -1,4 +1,4 @@
-"""Map sets (``reloc.mapset``): a one-shard set answers as its map does, a two-shard set
+"""Map sets (``reloc.localization.mapset``): a one-shard set answers as its map does, a set
 answers each recording's queries from the right shard, shards with other ORB settings are
 refused, and query / evaluate / info accept a set."""
 
@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 from helpers import assert_one_line_error, run_cli
 
-from reloc.build import build_map
-from reloc.evaluation import evaluate
-from reloc.features import OrbConfig
-from reloc.geometry import pose_errors
-from reloc.images import read_gray
-from reloc.localize import LocalizeConfig, QueryInput, load_localizer
-from reloc.mapdb import read_map
-from reloc.mapset import MapSet, load_map_set, write_manifest
-from reloc.tum import load_sequence
+from reloc.build.builder import build_map
+from reloc.core.geometry import pose_errors
+from reloc.evaluation.evaluator import evaluate
+from reloc.features.orb import OrbConfig
+from reloc.io.images import read_gray
+from reloc.io.tum import load_sequence
+from reloc.localization.localize import LocalizeConfig, QueryInput, load_localizer
+from reloc.localization.mapset import MapSet, load_map_set, write_manifest
+from reloc.mapfile.mapdb import read_map
 
 
 def _without_set_fields(d: dict) -> dict:
@@ -62,7 +62,7 @@ def test_two_shards_answer_from_the_right_shard(fr1_map, fr3_shard, fr1_dir, fr3
     n1 = read_map(fr1_map, load_index=False).n_frames
     assert mapset.data.n_frames == n1 + read_map(fr3_shard, load_index=False).n_frames
     for seq_dir, shard, cam in ((fr1_dir, "fr1", "fr1"), (fr3_dir, "fr3", "fr3")):
-        from reloc.camera import PRESETS
+        from reloc.core.camera import PRESETS
 
         mapset.camera = PRESETS[cam]
         seq = load_sequence(seq_dir)
@@ -155,7 +155,7 @@ def test_evaluate_a_recording_in_the_second_shard(fr1_map, fr3_shard, fr3_dir, t
     # the Python entry point takes a set's path too
     seq = load_sequence(fr3_dir)
     f = next(f for f in seq.frames if f.index % 5 == 0 and f.t_world_cam is not None)
-    from reloc.camera import PRESETS
+    from reloc.core.camera import PRESETS
 
     r = reloc.localize_image(fr3_dir / f.rgb, reloc.load_map(manifest, camera=PRESETS["fr3"]))
     assert r.localized and r.shard == "fr3"

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from reloc.images import read_gray
-from reloc.mapdb import read_map
-from reloc.matching import Retriever, hamming_distances, match_frame, ratio_matches
+from reloc.io.images import read_gray
+from reloc.mapfile.mapdb import read_map
+from reloc.retrieval.matching import Retriever, hamming_distances, match_frame, ratio_matches
 
 
 def _bf_ratio(query, train, ratio, max_distance):
@@ -27,7 +27,7 @@ def _bf_ratio(query, train, ratio, max_distance):
 @pytest.fixture(scope="module")
 def fr1_query(fr1_map, fr1_dir):
     data = read_map(fr1_map)
-    from reloc.features import extract
+    from reloc.features.orb import extract
 
     img = read_gray(fr1_dir / data.heldout.rgb[3])
     _, desc = extract(img, data.orb_config)
@@ -105,7 +105,7 @@ def test_search_with_its_own_thread_count_restores_the_callers(fr1_map):
     setting (what later searches and matches use) is left as it was."""
     import faiss
 
-    from reloc.localize import load_localizer
+    from reloc.localization.localize import load_localizer
 
     loc = load_localizer(fr1_map)
     desc = loc.data.features.descriptors[:300]

@@ -1,4 +1,4 @@
-"""reloc.metrics on fabricated results with known answers."""
+"""reloc.evaluation.metrics on fabricated results with known answers."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from reloc import metrics
+from reloc.evaluation import metrics
 
 # -------------------------------------------------------------------- statistics
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reloc.camera import Camera
-from reloc.evaluation import view_overlaps
+from reloc.core.camera import Camera
+from reloc.evaluation.evaluator import view_overlaps
 
 CAM = Camera(fx=500.0, fy=500.0, cx=319.5, cy=239.5, name="test")
 IDENTITY = np.array([0, 0, 0, 0, 0, 0, 1.0])

@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 from helpers import assert_one_line_error, gt_pose_at, make_mini_sequence, run_cli, tum_rows
 
-from reloc.errors import FormatError
-from reloc.mapdb import read_map
-from reloc.tum import (
+from reloc.core.errors import FormatError
+from reloc.io.tum import (
     NO_POSE_GAP,
     NO_POSE_OUTSIDE,
     interpolate_poses,
     pose_coverage,
     read_trajectory,
 )
+from reloc.mapfile.mapdb import read_map
 
 SHIFT_M = np.array([0.05, 0.0, 0.0])  # a trajectory that is the ground truth moved by 5 cm
 
@@ -102,8 +102,8 @@ def test_dense_trajectory_is_interpolated_like_ground_truth(mini, tmp_path):
 def test_evaluate_measures_against_the_folders_ground_truth(mini, tmp_path):
     """A map posed 5 cm off the ground truth: its queries are 5 cm off; the ground-truth
     map of the same frames is not."""
-    from reloc.build import build_map
-    from reloc.evaluation import evaluate
+    from reloc.build.builder import build_map
+    from reloc.evaluation.evaluator import evaluate
 
     gt = _gt(mini.root)
     _write_traj(tmp_path / "off.txt", gt[:, 0], gt[:, 1:4] + SHIFT_M, gt[:, 4:8])

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reloc.build import build_map
-from reloc.evaluation import evaluate
-from reloc.localize import LocalizeConfig, load_localizer
-from reloc.tum import read_file_list
+from reloc.build.builder import build_map
+from reloc.evaluation.evaluator import evaluate
+from reloc.io.tum import read_file_list
+from reloc.localization.localize import LocalizeConfig, load_localizer
 
 
 def _half(seq_dir) -> float:

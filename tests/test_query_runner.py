@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from reloc.query import QueryRunner
+from reloc.localization.runner import QueryRunner
 
 
 class _SlowLocalizer:

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from helpers import as_format_version_1, assert_one_line_error, make_mini_sequence, run_cli
 
-from reloc.build import build_map
-from reloc.camera import PRESETS
-from reloc.evaluation import evaluate
-from reloc.mapdb import read_map, write_map
+from reloc.build.builder import build_map
+from reloc.core.camera import PRESETS
+from reloc.evaluation.evaluator import evaluate
+from reloc.mapfile.mapdb import read_map, write_map
 
 FR1_NAME = "rgbd_dataset_freiburg1_xyz"
 FR3_NAME = "rgbd_dataset_freiburg3_teddy"

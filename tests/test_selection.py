@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from helpers import assert_usage_error, run_cli
 
-from reloc.build import FrameSelection, parse_range
-from reloc.mapdb import read_map
-from reloc.tum import Frame, load_sequence
+from reloc.build.builder import FrameSelection, parse_range
+from reloc.io.tum import Frame, load_sequence
+from reloc.mapfile.mapdb import read_map
 
 
 def _frames(n=20, dt=0.1):

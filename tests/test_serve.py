@@ -461,8 +461,8 @@ def test_sigterm_stops_the_worker_processes(pool_server, images):
 
 
 def _blocking_app(tmp_path, monkeypatch, *, block_load=None, block_query=None, **config):
-    from reloc.localize import LocalizeConfig, Localizer
-    from reloc.serve import ServeConfig, Service, create_app
+    from reloc.localization.localize import LocalizeConfig, Localizer
+    from reloc.service.app import ServeConfig, Service, create_app
 
     map_file = tmp_path / "fake.h5"
     map_file.write_bytes(b"x")
@@ -489,7 +489,7 @@ def _png(width=640, height=480) -> bytes:
 def test_health_is_503_until_the_map_is_loaded(tmp_path, monkeypatch):
     from starlette.testclient import TestClient
 
-    from reloc.mapdb import describe_map
+    from reloc.mapfile.mapdb import describe_map
 
     loaded = threading.Event()
     service, app = _blocking_app(tmp_path, monkeypatch, block_load=loaded)
@@ -534,8 +534,8 @@ def test_request_timeout_is_504_and_the_query_keeps_its_place(tmp_path, monkeypa
 
 
 def test_a_map_that_cannot_be_loaded_is_reported(tmp_path):
-    from reloc.errors import MapError
-    from reloc.serve import ServeConfig, Service
+    from reloc.core.errors import MapError
+    from reloc.service.app import ServeConfig, Service
 
     stopped = []
 
@@ -554,8 +554,8 @@ def test_a_map_that_cannot_be_loaded_is_reported(tmp_path):
 
 
 def test_settings_defaults_are_localize_config_defaults():
-    from reloc.localize import LocalizeConfig
-    from reloc.settings import QUERY_SETTINGS
+    from reloc.localization.localize import LocalizeConfig
+    from reloc.localization.settings import QUERY_SETTINGS
 
     config = LocalizeConfig()
     for name, s in QUERY_SETTINGS.items():

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from reloc.errors import RelocError, SequenceError
+from reloc.core.errors import RelocError, SequenceError
 from reloc.synth import scene_planes, synthesize_sequence, synthetic_corners_world
 
 N_FRAMES = 12

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from reloc.errors import FormatError, SequenceError
-from reloc.tum import (
+from reloc.core.errors import FormatError, SequenceError
+from reloc.io.tum import (
     Trajectory,
     interpolate_poses,
     load_sequence,

@@ -1,4 +1,4 @@
-"""The query's worker pool (reloc.workers)."""
+"""The query's worker pool (reloc.core.workers)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import threading
 
 import pytest
 
-from reloc.workers import background
+from reloc.core.workers import background
 
 
 def test_background_runs_in_a_pool_thread_and_delivers_errors():
@@ -29,7 +29,7 @@ def test_work_submitted_from_the_pool_runs_inline_instead_of_deadlocking():
 def test_run_shared_covers_every_range_once_and_never_waits_for_a_busy_pool():
     import time
 
-    from reloc.workers import run_shared
+    from reloc.core.workers import run_shared
 
     def record(seen):
         def fn(lo, hi):

@@ -13,10 +13,9 @@ exact depth; deterministic for a seed (the same arguments give byte-identical fi
   ground truth, camera.yaml; its docstring documents the layout.
 """
 
-from reloc.synth.render import FAR_M, FOCAL_PX, NEAR_M
+from reloc.synth.render import FAR_M, FOCAL_PX, NEAR_M, SynthPlane
 from reloc.synth.scene import (
     SyntheticScene,
-    SynthPlane,
     make_scene,
     scene_planes,
     synthetic_corners_world,

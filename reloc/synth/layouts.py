@@ -2,7 +2,7 @@
 
 The scene and camera path are those of ``reloc.synth.sequence`` (same seed, same world);
 frame ``i`` is rendered at path time ``i * STEP_S``. Both layouts are read back by
-``reloc.layouts``, whose docstring gives the file formats.
+``reloc.io.layouts``, whose docstring gives the file formats.
 
 * 7-Scenes: colour with the ``7scenes`` preset's colour camera, depth rendered from its
   depth camera (585 px focal length, placed by ``T_color_depth``), so reading it needs the
@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from reloc.camera import PRESETS
-from reloc.errors import SequenceError
+from reloc.core.camera import PRESETS
+from reloc.core.errors import SequenceError
 from reloc.synth.render import FAR_M
 from reloc.synth.scene import _check_seed, make_scene
 from reloc.synth.sequence import (

@@ -25,17 +25,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from reloc.errors import RelocError
+from reloc.core.errors import RelocError
 from reloc.synth.render import (
     FOCAL_PX,
     MIP_ALIGN,
     TEXELS_PER_M,
     MipTexture,
+    SynthPlane,
     mip_texture,
     render_view,
 )
@@ -49,75 +49,6 @@ _WALL_H = 2.6
 # --------------------------------------------------------------------------
 # Scene geometry
 # --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class SynthPlane:
-    """One textured rectangle of the synthetic scene (world frame, metres).
-
-    The rectangle is ``{origin_world + a * axis_u_world + b * axis_v_world :
-    0 <= a <= size_m[0], 0 <= b <= size_m[1]}``. Seen from its front side,
-    ``axis_u_world`` points right and ``axis_v_world`` points down in the
-    texture image.
-
-    Attributes
-    ----------
-    name : str
-        E.g. ``"floor"``, ``"wall_back"``, ``"box1_front"``.
-    origin_world : numpy.ndarray, shape (3,), metres
-        Corner of the rectangle at texture coordinates (0, 0).
-    axis_u_world, axis_v_world : numpy.ndarray, shape (3,)
-        Orthonormal in-plane directions.
-    normal_world : numpy.ndarray, shape (3,)
-        Unit normal pointing to the visible (front) side.
-    size_m : tuple of float
-        Extent ``(along u, along v)`` in metres.
-    """
-
-    name: str
-    origin_world: np.ndarray
-    axis_u_world: np.ndarray
-    axis_v_world: np.ndarray
-    normal_world: np.ndarray
-    size_m: tuple[float, float]
-
-    @property
-    def corners_world(self) -> np.ndarray:
-        """The 4 corners, shape (4, 3), metres, in texture order (0,0), (w,0), (w,h), (0,h)."""
-        su, sv = self.size_m
-        o, u, v = self.origin_world, self.axis_u_world, self.axis_v_world
-        return np.stack([o, o + su * u, o + su * u + sv * v, o + sv * v])
-
-    def signed_distance(self, points_world: np.ndarray) -> np.ndarray:
-        """Signed distance of points to the infinite plane.
-
-        Parameters
-        ----------
-        points_world : numpy.ndarray, shape (N, 3) or (3,), metres
-
-        Returns
-        -------
-        numpy.ndarray, shape (N,) or (), metres, positive on the front side.
-        """
-        p = np.asarray(points_world, dtype=np.float64)
-        return (p - self.origin_world) @ self.normal_world
-
-    def plane_coords(self, points_world: np.ndarray) -> np.ndarray:
-        """In-plane coordinates ``(a, b)`` of points, shape (N, 2), metres."""
-        d = np.asarray(points_world, dtype=np.float64) - self.origin_world
-        return np.stack([d @ self.axis_u_world, d @ self.axis_v_world], axis=-1)
-
-    def contains(self, points_world: np.ndarray, tol_m: float = 1e-3) -> np.ndarray:
-        """Whether points lie on the rectangle within ``tol_m``, shape (N,) bool."""
-        ab = self.plane_coords(points_world)
-        su, sv = self.size_m
-        inside = (
-            (ab[..., 0] >= -tol_m)
-            & (ab[..., 0] <= su + tol_m)
-            & (ab[..., 1] >= -tol_m)
-            & (ab[..., 1] <= sv + tol_m)
-        )
-        return inside & (np.abs(self.signed_distance(points_world)) <= tol_m)
 
 
 def _plane(name: str, origin, u, v, n, size) -> SynthPlane:

@@ -55,11 +55,11 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from reloc.errors import CameraError, SequenceError
-from reloc.fsutil import swap_into_place
-from reloc.geometry import matrix_to_quat_xyzw
-from reloc.synth.render import FAR_M, FOCAL_PX
-from reloc.synth.scene import SynthPlane, _check_seed, _streams, make_scene
+from reloc.core.errors import CameraError, SequenceError
+from reloc.core.fsutil import swap_into_place
+from reloc.core.geometry import matrix_to_quat_xyzw
+from reloc.synth.render import FAR_M, FOCAL_PX, SynthPlane
+from reloc.synth.scene import _check_seed, _streams, make_scene
 
 logger = logging.getLogger(__name__)
 
