@@ -41,6 +41,12 @@ CAMERA_HELP = ("Camera model: " + "|".join(PRESETS) + " or an OpenCV/ORB-SLAM YA
                "ScanNet's intrinsic/ files -- else the preset named by the folder).")
 
 
+query_camera_option = click.option(
+    "--camera", default=None, metavar="PRESET|FILE.yaml",
+    help="Camera of the query images when it differs from the map's: a preset ("
+         + "|".join(PRESETS) + ") or an OpenCV/ORB-SLAM YAML file.")
+
+
 def _setting_type(setting):
     """The click type of a ``reloc.localization.settings.Setting`` (its range included)."""
     if setting.kind is int:
@@ -154,7 +160,7 @@ def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, feature
     """Build a map of SEQUENCE_DIR... (TUM RGB-D, 7-Scenes or ScanNet folders, one
     recording each, in one world frame) into one HDF5 file, or with --shards one file
     each into a folder."""
-    from reloc.build.builder import build_map, build_shards, default_jobs, parse_range
+    from reloc.build.builder import build_map, build_shards, parse_range
     from reloc.distributed.cluster import resolve_scheduler
     from reloc.features.orb import OrbConfig
 
@@ -197,7 +203,7 @@ def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, feature
                     min_fast_threshold=min_fast_threshold)
     common = dict(camera=camera, holdout_every=holdout_every or 0,
                   holdout_offset=holdout_offset, range_s=range_s, stride=stride,
-                  max_dt_s=max_dt, overwrite=overwrite, jobs=jobs or default_jobs(),
+                  max_dt_s=max_dt, overwrite=overwrite, jobs=jobs,
                   index=index_kind, scheduler=scheduler, send_images=send_images)
     with progress_bar(not _quiet(), desc="build-map") as wrap:
         if shards:

@@ -11,6 +11,7 @@ from reloc.cli.commands import (
     _quiet,
     config_from_options,
     matching_options,
+    query_camera_option,
     query_scheduler_option,
     verbosity_options,
 )
@@ -77,8 +78,7 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @click.option("--negatives", "negatives_dir", type=click.Path(path_type=Path), default=None,
               help="Folder of images of other scenes (or a TUM sequence): each one "
                    "localized is a false accept.")
-@click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
-              help="Camera of the query images when it differs from the map's.")
+@query_camera_option
 @click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
               default=None, help="Association tolerance in seconds [default: the map's].")
 @matching_options

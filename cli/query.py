@@ -16,6 +16,7 @@ from reloc.cli.commands import (
     _quiet,
     config_from_options,
     matching_options,
+    query_camera_option,
     query_scheduler_option,
     verbosity_options,
 )
@@ -31,7 +32,9 @@ def iter_image_paths(images: tuple[str, ...], from_list: Path | None) -> Iterato
         if path.is_dir():
             found = sorted(q for q in path.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
             if not found:
-                raise ImageError("folder holds no images", where=path)
+                hint = (f"a TUM sequence keeps its colour frames in {path / 'rgb'}"
+                        if (path / "rgb").is_dir() else None)
+                raise ImageError("folder holds no images", where=path, hint=hint)
             yield from found
         else:
             yield path
@@ -156,8 +159,7 @@ def _remote_results(server: str, token_file: Path | None, settings: dict,
               help="With --server: file holding the service's bearer token.")
 @click.option("--from-list", type=click.Path(path_type=Path), default=None,
               help="Text file with one image path per line.")
-@click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
-              help="Camera of the query images when it differs from the map's.")
+@query_camera_option
 @matching_options
 @click.option("--depth", "depth_path", type=click.Path(path_type=Path), default=None,
               help="Depth PNG of the query (single image): distance from measured depth.")

@@ -11,7 +11,13 @@ from pathlib import Path
 
 import click
 
-from reloc.cli.commands import _quiet, config_from_options, matching_options, verbosity_options
+from reloc.cli.commands import (
+    _quiet,
+    config_from_options,
+    matching_options,
+    query_camera_option,
+    verbosity_options,
+)
 from reloc.cli.main import FiniteFloatRange, cli
 from reloc.core.errors import RelocError
 
@@ -92,8 +98,7 @@ def _access_log(enabled: bool) -> None:
               help="TLS certificate (PEM): serve HTTPS (with --keyfile).")
 @click.option("--keyfile", type=click.Path(path_type=Path, dir_okay=False), default=None,
               help="TLS private key (PEM).")
-@click.option("--camera", default=None, metavar="fr1|fr2|fr3|FILE.yaml",
-              help="Camera of the query images when it differs from the map's.")
+@query_camera_option
 @matching_options
 @click.option("--no-access-log", is_flag=True, help="No JSON access-log lines on stderr.")
 @verbosity_options

@@ -43,6 +43,7 @@ from reloc.features.frames import (
 )
 from reloc.core.camera import Camera, resolve_camera
 from reloc.core.errors import MapError, SequenceError
+from reloc.core.workers import usable_cores
 from reloc.features.orb import OrbConfig
 from reloc.io.layouts import count_frames, open_recording
 from reloc.mapfile.mapdb import (
@@ -301,10 +302,8 @@ def _chunks(n: int, jobs: int) -> list[tuple[int, int]]:
 
 
 def default_jobs() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:
-        return max(1, os.cpu_count() or 1)
+    """Extraction processes of a build by default: one per usable core."""
+    return usable_cores()
 
 
 @dataclass
@@ -438,7 +437,7 @@ def build_map(
     stride: int = 1,
     max_dt_s: float = DEFAULT_MAX_DT_S,
     overwrite: bool = False,
-    jobs: int = 1,
+    jobs: int | None = None,
     index: str | None = None,
     progress: Callable[[Iterable], Iterable] | None = None,
     poses: str | Path | list[str | Path | None] | None = None,
@@ -461,8 +460,8 @@ def build_map(
     append_to: an existing map the recordings are added to (its frames are kept as
     they are, the index is rebuilt over all); ``output`` None writes it in place.
     orb: None = ``OrbConfig()``, or the map's settings when appending (given settings
-    must equal them). jobs: processes extracting features (1 = this one; the result
-    is identical). scheduler: extract on a Dask cluster instead (``reloc.distributed.cluster.
+    must equal them). jobs: processes extracting features (None = one per usable core, as
+    ``reloc build-map``; 1 = this one; the map is the same). scheduler: extract on a Dask cluster instead (``reloc.distributed.cluster.
     connect``: an address, ``local:N`` or a Client; ``jobs`` is then ignored), the
     workers reading the images from the same paths, or, with ``send_images``, getting
     their bytes from this process. progress: optional wrapper of the frame iterator.
@@ -495,6 +494,7 @@ def build_map(
     if output is None:
         raise ValueError("output is required unless appending")
     orb = orb or OrbConfig()
+    jobs = default_jobs() if jobs is None else jobs
     selection = FrameSelection(range_s=tuple(range_s), stride=stride,  # type: ignore[arg-type]
                                holdout_every=holdout_every, holdout_offset=holdout_offset)
     target = check_target(output, overwrite)

@@ -1,8 +1,8 @@
 """Background threads for the work one query can overlap (OpenCV, faiss and most of
 numpy release the GIL while they compute).
 
-One pool per process, one thread per core, created on first use (nothing at import
-time). Work submitted from a pool thread runs in that thread.
+One pool per process, one thread per usable core (``usable_cores``), created on first
+use (nothing at import time). Work submitted from a pool thread runs in that thread.
 """
 
 from __future__ import annotations
@@ -21,6 +21,15 @@ _POOL: ThreadPoolExecutor | None = None
 _LOCK = threading.Lock()
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, which ``os.cpu_count`` ignores):
+    the thread and process budget of every pool reloc makes."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def background(fn: Callable[..., T], *args: Any, **kwargs: Any) -> Future[T]:
     """Run ``fn(*args, **kwargs)`` in the process' worker pool; called from one of the
     pool's own threads, run it at once in that thread (a pool thread waiting for the
@@ -35,7 +44,7 @@ def background(fn: Callable[..., T], *args: Any, **kwargs: Any) -> Future[T]:
         return done
     with _LOCK:
         if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
+            _POOL = ThreadPoolExecutor(max_workers=usable_cores(),
                                        thread_name_prefix=_PREFIX)
     return _POOL.submit(fn, *args, **kwargs)
 

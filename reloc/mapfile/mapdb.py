@@ -95,6 +95,7 @@ import numpy as np
 from reloc._version import __version__
 from reloc.core.camera import Camera
 from reloc.core.errors import CameraError, MapError
+from reloc.core.workers import usable_cores
 from reloc.features.orb import OrbConfig
 from reloc.mapfile.maparrays import CHECKSUM, BlockHasher, CheckedArray, DerivedArray
 
@@ -393,10 +394,7 @@ def _block_sha256_from(fh, offset: int) -> tuple[str, int]:
     fd = fh.fileno()
     end = max(offset, os.fstat(fd).st_size)
     starts = range(offset, end, _HASH_BLOCK)
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        cores = os.cpu_count() or 1
+    cores = usable_cores()
     if len(starts) <= 1 or cores <= 1:
         digests = [_block_digest(fd, a, min(a + _HASH_BLOCK, end)) for a in starts]
     else:

@@ -97,6 +97,7 @@ import faiss
 import numpy as np
 
 from reloc.core.errors import MapError
+from reloc.core.workers import usable_cores
 from reloc.retrieval.index_kinds import DEFAULT_INDEX, INDEX_KINDS, canonical_index_kind  # noqa: F401
 
 logger = logging.getLogger(__name__)
@@ -127,12 +128,7 @@ def set_num_threads(n: int | None = None) -> int:
 
     OpenMP keeps the setting per thread: call it in every thread (and process) that
     searches. Returns the count set."""
-    if n is None:
-        try:
-            n = len(os.sched_getaffinity(0))
-        except AttributeError:  # pragma: no cover - not Linux
-            n = os.cpu_count() or 1
-    n = max(1, int(n))
+    n = usable_cores() if n is None else max(1, int(n))
     faiss.omp_set_num_threads(n)
     return n
 
