@@ -183,17 +183,10 @@ def test_entry_point_warns_when_faiss_came_first():
 
 def test_benchmarks_configure_the_process_like_the_cli():
     out = _python("import os, sys\nfrom benchmarks.common import configure_process\n"
+                  "before = sys.getswitchinterval()\n"
                   "configure_process()\nprint(os.environ.get('OMP_WAIT_POLICY'))\n"
-                  "print(sys.getswitchinterval())")
-    assert out.stdout.split() == ["PASSIVE", "0.0005"]
-
-
-def test_configure_process_shortens_the_gil_switch_interval_once():
-    out = _python("import sys\nfrom reloc.core.process import configure_process\n"
-                  "configure_process()\nprint(sys.getswitchinterval())\n"
-                  "sys.setswitchinterval(0.01)\nconfigure_process()\n"
-                  "print(sys.getswitchinterval())")
-    assert out.stdout.split() == ["0.0005", "0.01"]  # a program's own choice is kept
+                  "print(sys.getswitchinterval() == before)")
+    assert out.stdout.split() == ["PASSIVE", "True"]  # the GIL switch interval is Python's
 
 
 def test_configure_process(monkeypatch):

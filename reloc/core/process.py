@@ -6,15 +6,11 @@ other busy threads can take 50x longer; with ``OMP_WAIT_POLICY=PASSIVE`` idle
 threads sleep. ``reloc.retrieval.index.use_default_threads`` reads the policy from the
 environment and uses every core only when it is passive, else one thread.
 
-The interpreter's GIL switch interval goes from 5 ms to ``GIL_SWITCH_INTERVAL_S``
-(0.5 ms): a query runs on two threads (``LocalizeConfig.threads``) whose Python parts
-take turns with the GIL; with the default a thread that wants it can wait up to 5 ms
-for the other to let go (measured: 26.3 against 25.1 ms per query at 1000 map frames,
-``benchmarks/bench_query``'s map, 200 queries each, taking turns).
-
-The library never sets these itself (no import-time side effects): a program calls
-``configure_process()`` before anything imports faiss -- the ``reloc`` entry point and
-the benchmarks do. Nothing here imports faiss.
+The library never sets it itself (no import-time or process-wide side effects): a
+program calls ``configure_process()`` before anything imports faiss -- the ``reloc``
+entry point and the benchmarks do. Nothing here imports faiss. (The GIL switch
+interval is left as Python sets it: shortening it won ~1 ms per query, inside the
+run-to-run spread of bench_query.)
 """
 
 from __future__ import annotations
@@ -24,21 +20,15 @@ import sys
 from collections.abc import MutableMapping
 
 OMP_WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
-GIL_SWITCH_INTERVAL_S = 0.0005
-_DEFAULT_SWITCH_INTERVAL_S = 0.005
 
 
 def configure_process(environ: MutableMapping[str, str] | None = None) -> str | None:
-    """Set ``OMP_WAIT_POLICY=PASSIVE`` unless the environment already chose a policy,
-    and (for this process, ``environ`` None) the GIL switch interval to
-    ``GIL_SWITCH_INTERVAL_S`` unless the program changed it from Python's default.
+    """Set ``OMP_WAIT_POLICY=PASSIVE`` unless the environment already chose a policy.
 
     Returns None, or a warning for the caller to log when faiss was imported
     before and no policy was chosen: setting it now could not take effect, so it
     is left unset and faiss searches use one thread.
     """
-    if environ is None and sys.getswitchinterval() == _DEFAULT_SWITCH_INTERVAL_S:
-        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     env = os.environ if environ is None else environ
     if env.get(OMP_WAIT_POLICY_ENV):
         return None
