@@ -91,6 +91,7 @@ import functools
 import logging
 import math
 import os
+from collections.abc import Iterator
 from typing import Any
 
 import faiss
@@ -144,12 +145,8 @@ def _single_thread_if(small: bool):
     if not small:
         yield
         return
-    before = faiss.omp_get_max_threads()
-    faiss.omp_set_num_threads(1)
-    try:
+    with threads_here(1):
         yield
-    finally:
-        faiss.omp_set_num_threads(before)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -978,16 +975,14 @@ def top_frames(votes: np.ndarray, top_k: int, min_votes: int = 1) -> np.ndarray:
 FAISS_THREADS_ENV = "RELOC_FAISS_THREADS"
 
 
-def use_default_threads() -> int:
-    """Apply reloc's faiss thread policy (process wide) and return the thread count.
-
-    ``$RELOC_FAISS_THREADS`` if set (0 = all cores). Otherwise all cores when OpenMP
-    waits passively (``OMP_WAIT_POLICY=PASSIVE`` in the environment, see
-    ``reloc.core.process.configure_process``), else one thread: with spinning waits on a 2-core
-    machine under any other load, a 2-thread search of one query image was measured
-    at 0.78 s against 0.01 s with one thread. With passive waits, 2 threads cut the
-    retrieval of a 1000-frame map from 9.7 to 5.9 ms. Called when a map's index is
-    built or loaded, never at import time.
+def default_threads() -> int:
+    """reloc's faiss thread count: ``$RELOC_FAISS_THREADS`` if set (0 = all usable
+    cores). Otherwise all cores when OpenMP waits passively (``OMP_WAIT_POLICY=PASSIVE``
+    in the environment, see ``reloc.core.process.configure_process``), else one thread:
+    with spinning waits on a 2-core machine under any other load, a 2-thread search of
+    one query image was measured at 0.78 s against 0.01 s with one thread. With passive
+    waits, 2 threads cut the retrieval of a 1000-frame map from 9.7 to 5.9 ms. Read when
+    a map's index is built or loaded (``Retriever`` keeps it), never at import time.
     """
     passive = os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE"
     value = os.environ.get(FAISS_THREADS_ENV, "0" if passive else "1")
@@ -995,4 +990,21 @@ def use_default_threads() -> int:
         n = int(value)
     except ValueError:
         n = 1
-    return set_num_threads(n if n > 0 else None)
+    return usable_cores() if n <= 0 else n
+
+
+def use_default_threads() -> int:
+    """Set ``default_threads()`` for the calling thread (OpenMP keeps the count per
+    thread) and return it."""
+    return set_num_threads(default_threads())
+
+
+@contextlib.contextmanager
+def threads_here(n: int) -> Iterator[None]:
+    """faiss uses ``n`` threads in the calling thread while inside, as it did after."""
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)

@@ -136,15 +136,16 @@ class Retriever:
         self.data = data
         self.mode = RetrievalMode(mode)
         self._index = None
+        self.faiss_threads = 1
         if self.mode is RetrievalMode.INDEX:
             from reloc.retrieval.index import (
                 DEFAULT_INDEX,
                 build_index,
+                default_threads,
                 load_map_index,
-                use_default_threads,
             )
 
-            use_default_threads()
+            self.faiss_threads = default_threads()  # read once; set in each searching thread
             self._index = load_map_index(data)
             if self._index is None:
                 logger.warning("map has no stored index; building a %s index in memory "
@@ -155,18 +156,12 @@ class Retriever:
                ) -> tuple[np.ndarray, np.ndarray]:
         """``index`` mode: the ``knn`` nearest map descriptors of each query descriptor,
         (distances (M, knn), map rows (M, knn)). ``threads``: faiss threads for this call
-        (the calling thread's setting is restored after it; None: as set)."""
+        (None: ``faiss_threads``), set in the calling thread and restored after it."""
         assert self._index is not None, "search needs index retrieval"
-        if threads is None:
-            return self._index.search(query_desc, knn)
-        import faiss
+        from reloc.retrieval.index import threads_here
 
-        before = faiss.omp_get_max_threads()
-        faiss.omp_set_num_threads(max(1, int(threads)))
-        try:
+        with threads_here(self.faiss_threads if threads is None else threads):
             return self._index.search(query_desc, knn)
-        finally:
-            faiss.omp_set_num_threads(before)
 
     def rank(self, query_desc: np.ndarray, *, top_k: int = 5, ratio: float = 0.8,
              max_distance: int = 64, knn: int = 8, mutual: bool = False,
