@@ -389,25 +389,23 @@ def test_frame_votes_edge_cases():
         frame_votes(np.zeros((1, 1)), np.array([[1]]), None, 2)
 
 
-def test_ivf_scan_kernel_equals_numpy_twin_and_brute_force(clustered, monkeypatch):
-    """The compiled scan and its numpy twin give the k nearest of the probed lists by
-    (distance, row), which brute force over those lists gives too."""
-    desc, _, queries = clustered
-    idx = build_index("ivf", desc, nlist=64, nprobe=2)
-    monkeypatch.setenv("RELOC_KERNELS", "numpy")
-    twin = idx.search(queries, 8)
-    monkeypatch.delenv("RELOC_KERNELS")
+def test_ivf_scan_kernel_equals_brute_force_and_faiss(clustered, monkeypatch):
+    """The compiled scan gives the k nearest of the probed lists by (distance, row), as
+    brute force over those lists does, on one thread or two; without the kernel faiss'
+    IndexBinaryIVF scans a copy of the same lists: the same distances, and the same rows
+    but for ties at the k-th distance, which it breaks its own way."""
     from reloc.core import kernels
 
-    if kernels.enabled():
-        for a, b in zip(idx.search(queries, 8), twin, strict=True):
+    assert kernels.enabled(), "numba is part of the test extra"
+    desc, _, queries = clustered
+    idx = build_index("ivf", desc, nlist=64, nprobe=2)
+    got = idx.search(queries, 8)
+    set_num_threads(2)  # the queries split over two scanning threads
+    try:
+        for a, b in zip(idx.search(queries, 8), got, strict=True):
             np.testing.assert_array_equal(a, b)
-        set_num_threads(2)  # the queries split over two scanning threads
-        try:
-            for a, b in zip(idx.search(queries, 8), twin, strict=True):
-                np.testing.assert_array_equal(a, b)
-        finally:
-            set_num_threads(1)
+    finally:
+        set_num_threads(1)
     a = idx.arrays()
     off, code_rows = a["list_offsets"], a["code_rows"]
     _, lists = idx._index.search(queries, 2)
@@ -415,5 +413,12 @@ def test_ivf_scan_kernel_equals_numpy_twin_and_brute_force(clustered, monkeypatc
         cand = np.concatenate([code_rows[off[li]:off[li + 1]] for li in lists[i]])
         d = hamming(queries[i:i + 1], desc[cand])[0]
         best = np.lexsort((cand, d))[:8]
-        np.testing.assert_array_equal(twin[0][i], d[best])
-        np.testing.assert_array_equal(twin[1][i], cand[best])
+        np.testing.assert_array_equal(got[0][i], d[best])
+        np.testing.assert_array_equal(got[1][i], cand[best])
+    monkeypatch.setenv("RELOC_KERNELS", "numpy")
+    fa_dist, fa_rows = idx.search(queries, 8)
+    np.testing.assert_array_equal(fa_dist, got[0])
+    below = got[0] < got[0][:, -1:]  # not tied with the k-th
+    for i in range(len(queries)):
+        assert set(fa_rows[i][below[i]]) == set(got[1][i][below[i]])
+    assert (fa_rows != got[1]).any(axis=1).sum() < len(queries) // 2

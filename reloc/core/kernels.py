@@ -3,8 +3,9 @@ installed (``reloc[fast]``).
 
 Each kernel has a numpy twin in the module that uses it and gives the same answers
 (tested against it): the grid detector's FAST scores (OpenCV's own), spread and
-orientation moments give the same features; the retrieval's list scan and vote count
-the same neighbours and votes; the search by projection (projection, visibility and the
+orientation moments give the same features; the vote count the same votes; the
+retrieval's list scan the same neighbours as brute force (without the kernel faiss
+scans a copy of the lists); the search by projection (projection, visibility and the
 two nearest keypoints) and the choice of the best reprojecting match give the same
 matches in the same order (their arithmetic is spelled out in the same order; only
 ``log`` and BLAS may round the last bit differently); the Gauss-Newton pose refinement
@@ -148,7 +149,7 @@ def ivf_scan(q: np.ndarray, codes: np.ndarray, rows: np.ndarray, starts: np.ndar
     Hamming distance, ties by the lower row: q (M, W) and codes (N, W) uint64 words,
     rows (N,) the feature row of each code, starts / ends (M, P) int64. Returns
     (distances (M, k) int32, rows (M, k) int64), sorted by (distance, row); -1 rows
-    (distance 257) where fewer than k were scanned. Twin: ``reloc.retrieval.index._scan_numpy``."""
+    (distance 257) where fewer than k were scanned. Oracle: brute force in test_index."""
     m = len(q)
     out_d = np.full((m, k), 257, np.int32)
     out_r = np.full((m, k), -1, np.int64)

@@ -13,13 +13,14 @@ Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``; named in ``reloc.retrieva
     around binary k-means centroids (k-majority: Hamming assignment, per-bit
     majority vote); a query scans the ``nprobe`` lists with the nearest
     centroids exactly (full 256-bit Hamming), and only those. The centroid search is
-    faiss' (a small index); the lists are scanned by ``reloc.core.kernels.ivf_scan`` (numba;
-    numpy twin ``_scan_numpy``) over the stored layout -- the descriptors grouped by
-    list and the row of each -- which a map of format version 3 keeps memory-mapped
-    (its only copy of the descriptors), so loading reads the centroids only. Each
-    query keeps its k nearest by (distance, row); faiss' ``IndexBinaryIVF`` (which
-    maps of format version 2 stored, and which still loads from their blob) probes
-    the same lists and finds the same distances, ties at the k-th distance aside.
+    faiss' (a small index); the lists are scanned in place by
+    ``reloc.core.kernels.ivf_scan`` (numba, ``reloc[fast]``) over the stored layout -- the
+    descriptors grouped by list and the row of each -- which a map of format version 3
+    keeps memory-mapped (its only copy of the descriptors), so loading reads the
+    centroids only. Each query keeps its k nearest by (distance, row). Without the
+    kernel, faiss' ``IndexBinaryIVF`` scans a copy of the same lists, made on the first
+    search (it finds the same distances, ties at the k-th distance aside); maps of
+    format version 2 stored that index as a blob, which still loads.
     Building trains on the sample below, then assigns the descriptors to their lists
     a chunk at a time (4 bytes of list number per descriptor in memory). When ``ntop`` > 0
     the nearest centroids are found through a second, small IVF (``ntop`` lists
@@ -460,27 +461,6 @@ def _scan_pool() -> Any:
     return ThreadPoolExecutor(max_workers=8, thread_name_prefix="reloc-ivf-scan")
 
 
-_POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], np.int64)
-
-
-def _scan_numpy(q: np.ndarray, codes: np.ndarray, rows: np.ndarray, starts: np.ndarray,
-                ends: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """numpy twin of ``reloc.core.kernels.ivf_scan`` (same arguments as bytes: q (M, 32),
-    codes (N, 32) uint8): per query the k scanned codes nearest by (distance, row)."""
-    m = len(q)
-    out_d = np.full((m, k), MISSING_DISTANCE, np.int32)
-    out_r = np.full((m, k), -1, np.int64)
-    for i in range(m):
-        pos = np.concatenate([np.arange(a, b) for a, b in zip(starts[i], ends[i], strict=True)])
-        if len(pos) == 0:
-            continue
-        d = _POPCOUNT8[np.bitwise_xor(codes[pos], q[i])].sum(axis=1)
-        key = np.sort((d << 40) | np.asarray(rows[pos], np.int64))[:k]
-        out_d[i, :len(key)] = key >> 40
-        out_r[i, :len(key)] = key & ((1 << 40) - 1)
-    return out_d, out_r
-
-
 def _raw(a: Any) -> np.ndarray:
     """The array behind a map's checked array (``reloc.mapfile.mapdb``), or ``a`` itself."""
     return getattr(a, "unchecked", a)
@@ -511,6 +491,7 @@ class IVFIndex(DescriptorIndex):
         self._codes = codes
         self._descriptors = descriptors  # to gather the codes from (a fresh build)
         self._nprobe = int(params.get("nprobe") or _IVF_DEFAULTS["nprobe"])
+        self._faiss: tuple[Any, tuple] | None = None  # (IndexBinaryIVF, what it points to)
 
     @property
     def ntotal(self) -> int:
@@ -580,8 +561,10 @@ class IVFIndex(DescriptorIndex):
         codes, rows = _raw(codes), _raw(rows)
         from reloc.core import kernels
 
-        if not kernels.enabled():
-            return _scan_numpy(q, codes, rows, starts, ends, k)
+        if not kernels.enabled():  # faiss scans a copy of the same lists
+            ivf = self._faiss_ivf()
+            ivf.nprobe = self.nprobe
+            return ivf.search(q, k)
         qw, cw = q.view(np.uint64), codes.view(np.uint64)
         threads = min(get_num_threads(), m // _SCAN_MIN_QUERIES)
         if threads <= 1:
@@ -597,23 +580,34 @@ class IVFIndex(DescriptorIndex):
     def serialize(self) -> np.ndarray:
         """The index as a faiss ``IndexBinaryIVF`` blob (as maps of format version 2
         stored it; ``load_index`` reads it back)."""
-        c = self._centroids
-        quantizer, keep = _quantizer(c["centroids"], c["top_centroids"], c["top_assign"],
-                                     self.nprobe_top or 1)
-        ivf = faiss.IndexBinaryIVF(quantizer, DESCRIPTOR_BITS, len(self._offsets) - 1)
-        ivf.is_trained = True
+        ivf = self._faiss_ivf()
         ivf.nprobe = self.nprobe
-        codes, rows = self._layout()
-        codes = np.ascontiguousarray(_raw(codes))
-        ids = np.ascontiguousarray(_raw(rows), np.int64)
-        assign = np.repeat(np.arange(len(self._offsets) - 1, dtype=np.int64),
-                           np.diff(self._offsets))
-        if len(ids):
-            ivf.add_core(len(ids), faiss.swig_ptr(codes), faiss.swig_ptr(ids),
-                         faiss.swig_ptr(assign))
-        blob = np.asarray(faiss.serialize_index_binary(ivf), np.uint8)
-        del keep
-        return blob
+        return np.asarray(faiss.serialize_index_binary(ivf), np.uint8)
+
+    def _faiss_ivf(self) -> Any:
+        """faiss' ``IndexBinaryIVF`` over the same centroids and lists, the codes copied
+        into it (checked first), made once: the list scan where the compiled kernel is
+        not used, and the blob of format version 2."""
+        if self._faiss is None:
+            c = self._centroids
+            quantizer, keep = _quantizer(c["centroids"], c["top_centroids"], c["top_assign"],
+                                         self.nprobe_top or 1)
+            ivf = faiss.IndexBinaryIVF(quantizer, DESCRIPTOR_BITS, len(self._offsets) - 1)
+            ivf.is_trained = True
+            codes, rows = self._layout()
+            for a in (codes, rows):
+                check = getattr(a, "check_ranges", None)
+                if check is not None and self.ntotal:
+                    check(np.array([0]), np.array([self.ntotal]))
+            codes = np.ascontiguousarray(_raw(codes))
+            ids = np.ascontiguousarray(_raw(rows), np.int64)
+            assign = np.repeat(np.arange(len(self._offsets) - 1, dtype=np.int64),
+                               np.diff(self._offsets))
+            if len(ids):
+                ivf.add_core(len(ids), faiss.swig_ptr(codes), faiss.swig_ptr(ids),
+                             faiss.swig_ptr(assign))
+            self._faiss = (ivf, (quantizer, keep))
+        return self._faiss[0]
 
     @classmethod
     def build(cls, descriptors: np.ndarray, rows: np.ndarray | None,
