@@ -221,6 +221,10 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
         if draw and scheduler is not None:
             raise click.UsageError("--draw reads the map here; it cannot be used with "
                                    "--scheduler")
+        if single:  # loading numba's kernels costs one query more than they save it
+            from reloc.core import kernels
+
+            kernels.use(False)
         client = None
         if scheduler is not None:  # open while the results are read; closed with the command
             stack = contextlib.ExitStack()

@@ -21,6 +21,16 @@ def shared_data_dir() -> Path:
     return Path(os.environ.get("RELOC_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
+@pytest.fixture
+def kernel_mode():
+    """``kernel_mode("numpy")`` turns the compiled kernels off in this test, any other
+    mode on (``reloc.core.kernels.use``); as the environment says again after it."""
+    from reloc.core import kernels
+
+    yield lambda mode: kernels.use(mode != "numpy")
+    kernels.use(None)
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     root = shared_data_dir()

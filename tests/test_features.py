@@ -116,7 +116,7 @@ def test_overlapped_then_sees_every_row_once_in_order(images, monkeypatch):
         assert np.array_equal(np.concatenate(out), d1.astype(np.int64).sum(axis=1))
 
 
-def test_compiled_corners_equal_their_numpy_twins(images, monkeypatch):
+def test_compiled_corners_equal_their_numpy_twins(images, kernel_mode):
     """The numba FAST scores are OpenCV's own (``KeyPoint.response``), and the grid
     extraction with the kernels (scores, spread, orientation moments) gives the very
     keypoints and descriptors of its numpy twin, on real frames, a blurred one (where
@@ -138,7 +138,7 @@ def test_compiled_corners_equal_their_numpy_twins(images, monkeypatch):
         for img in [*images, blurred]:
             out = {}
             for mode in ("numba", "numpy"):
-                monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+                kernel_mode(mode)
                 out[mode] = F.extract(img, cfg)
             assert len(out["numba"][0]) > 0.9 * cfg.n_features
             for a, b in zip(out["numba"], out["numpy"], strict=True):

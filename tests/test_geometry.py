@@ -269,7 +269,7 @@ def test_refine_pose_scales_residuals_by_sigma():
     assert res.inliers[0] and not res.inliers[1] and res.inliers[2:].all()
 
 
-def test_refine_pose_compiled_equals_numpy(monkeypatch):
+def test_refine_pose_compiled_equals_numpy(kernel_mode):
     """The compiled Gauss-Newton loop (normal equations, Cholesky step, rotation update)
     and the numpy one refine to the same pose (to rounding) with the same inliers, with
     weights, sigmas and outliers; so does the PnP refinement."""
@@ -291,7 +291,7 @@ def test_refine_pose_compiled_equals_numpy(monkeypatch):
     t1 = t0 + np.array([0.03, 0.02, -0.04])
     out = {}
     for mode in ("numba", "numpy"):
-        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+        kernel_mode(mode)
         out[mode] = refine_pose(X, uv, K, R1, t1, sigma_px=sigma, weights=weights, chi2=9.0)
     a, b = out["numba"], out["numpy"]
     assert np.array_equal(a.inliers, b.inliers) and not a.inliers[:40].any()
@@ -302,7 +302,7 @@ def test_refine_pose_compiled_equals_numpy(monkeypatch):
     assert 0 < a.position_std_m < 0.05
     pnp = {}
     for mode in ("numba", "numpy"):
-        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+        kernel_mode(mode)
         pnp[mode] = solve_pnp(X, uv, K, ransac_px=3.0)
     a, b = pnp["numba"], pnp["numpy"]
     assert np.array_equal(a.inliers, b.inliers) and len(a.inliers) > 300

@@ -282,7 +282,7 @@ def test_frame_votes_hand_made_example():
     assert not (matches[:, 0] == 4).any()
 
 
-def test_compiled_vote_counts_equal_frame_votes(monkeypatch):
+def test_compiled_vote_counts_equal_frame_votes(kernel_mode):
     """The compiled vote count (``frame_vote_counts``) equals ``frame_votes``' votes on
     the hand-made lists, on random lists with ties, repeated frames and missing
     neighbours, and for other ratios and distances; without numba it is frame_votes."""
@@ -306,7 +306,7 @@ def test_compiled_vote_counts_equal_frame_votes(monkeypatch):
             got = frame_vote_counts(d, r, nf, ratio, max_d, feature_offsets=off)
             np.testing.assert_array_equal(got, ref)
             assert ref.sum() > 0
-    monkeypatch.setenv(kernels.KERNELS_ENV, "numpy")
+    kernel_mode("numpy")
     np.testing.assert_array_equal(frame_vote_counts(dist, rows, 5, feature_offsets=offsets),
                                   [2, 1, 0, 1, 0])
 
@@ -389,7 +389,7 @@ def test_frame_votes_edge_cases():
         frame_votes(np.zeros((1, 1)), np.array([[1]]), None, 2)
 
 
-def test_ivf_scan_kernel_equals_brute_force_and_faiss(clustered, monkeypatch):
+def test_ivf_scan_kernel_equals_brute_force_and_faiss(clustered, kernel_mode):
     """The compiled scan gives the k nearest of the probed lists by (distance, row), as
     brute force over those lists does, on one thread or two; without the kernel faiss'
     IndexBinaryIVF scans a copy of the same lists: the same distances, and the same rows
@@ -415,7 +415,7 @@ def test_ivf_scan_kernel_equals_brute_force_and_faiss(clustered, monkeypatch):
         best = np.lexsort((cand, d))[:8]
         np.testing.assert_array_equal(got[0][i], d[best])
         np.testing.assert_array_equal(got[1][i], cand[best])
-    monkeypatch.setenv("RELOC_KERNELS", "numpy")
+    kernel_mode("numpy")
     fa_dist, fa_rows = idx.search(queries, 8)
     np.testing.assert_array_equal(fa_dist, got[0])
     below = got[0] < got[0][:, -1:]  # not tied with the k-th

@@ -122,7 +122,7 @@ def test_best_reprojecting_keeps_the_closest_map_point(setup):
 
 
 @pytest.mark.parametrize("radius_px", [3.0, 10.0])
-def test_compiled_search_equals_numpy(setup, monkeypatch, radius_px):
+def test_compiled_search_equals_numpy(setup, radius_px, kernel_mode):
     """The numba kernel and its numpy twin find the same matches, in the same order."""
     from reloc.core import kernels
 
@@ -131,14 +131,14 @@ def test_compiled_search_equals_numpy(setup, monkeypatch, radius_px):
     frames = localmap.local_frames(loc.data, gt, 0, max_frames=6)
     out = {}
     for mode in ("numba", "numpy"):
-        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+        kernel_mode(mode)
         search = localmap.ProjectionSearch(feats, loc.data, frames, loc.camera.K, (640, 480))
         out[mode] = search.search(*cam_from_world(_perturb(gt, 0.01, 0.5)), radius_px=radius_px)
     assert len(out["numpy"]) > 500
     assert np.array_equal(out["numba"], out["numpy"])
 
 
-def test_compiled_best_reprojecting_equals_numpy(setup, monkeypatch):
+def test_compiled_best_reprojecting_equals_numpy(setup, kernel_mode):
     """The numba choice of the best reprojecting match per query keypoint equals numpy's,
     on matches found in several views (so that keypoints have several candidates)."""
     from reloc.core import kernels
@@ -151,7 +151,7 @@ def test_compiled_best_reprojecting_equals_numpy(setup, monkeypatch):
         R, t, radius_px=10.0)
     out = {}
     for mode in ("numba", "numpy"):
-        monkeypatch.setenv(kernels.KERNELS_ENV, mode)
+        kernel_mode(mode)
         out[mode] = localmap.best_reprojecting(m, feats, loc.data, loc.camera.K, R, t)
     assert len(np.unique(m[:, 0])) == len(out["numpy"]) < len(m) - 100
     assert np.array_equal(out["numba"], out["numpy"])

@@ -298,7 +298,7 @@ def test_version_3_index_scan_checks_the_lists_it_reads(tmp_path, monkeypatch):
         index.search(data.features.descriptors, 4)  # every list is probed
 
 
-def test_block_checksums_compiled_numpy_and_streamed_agree_and_catch_one_bit(monkeypatch):
+def test_block_checksums_compiled_numpy_and_streamed_agree_and_catch_one_bit(kernel_mode):
     from reloc.mapfile import maparrays
 
     rng = np.random.default_rng(3)
@@ -309,7 +309,7 @@ def test_block_checksums_compiled_numpy_and_streamed_agree_and_catch_one_bit(mon
     for lo in range(0, data.size, 3000):  # fed in pieces that straddle blocks
         hasher.update(data[lo:lo + 3000])
     np.testing.assert_array_equal(hasher.digests(), sums)
-    monkeypatch.setenv("RELOC_KERNELS", "numpy")
+    kernel_mode("numpy")
     np.testing.assert_array_equal(maparrays.block_checksums(data, 4096, blocks), sums)
     for byte in (0, 5000, 41959):
         for bit in (0, 7):

@@ -10,8 +10,10 @@ two nearest keypoints) and the choice of the best reprojecting match give the sa
 matches in the same order (their arithmetic is spelled out in the same order; only
 ``log`` and BLAS may round the last bit differently); the Gauss-Newton pose refinement
 agrees to rounding. ``enabled()`` says whether the kernels are used: numba importable,
-``$RELOC_KERNELS`` not ``numpy`` and the thread not inside ``numpy_twins``. They are
-compiled on first use and cached on disk by numba (``cache=True``), and release the GIL.
+the process's setting (``use``; by default ``$RELOC_KERNELS`` not ``numpy``, read once)
+and the thread not inside ``numpy_twins``. They are compiled on first use and cached on
+disk by numba (``cache=True``), and release the GIL; a ``Localizer`` loads them when it
+opens its map (``load``), so that no query pays for it.
 """
 
 from __future__ import annotations
@@ -40,11 +42,37 @@ def _numba() -> Any:
 _THREAD = threading.local()
 
 
+_SETTING: list[bool | None] = [None]  # the process's choice; None: from $RELOC_KERNELS
+
+
+def use(on: bool | None) -> None:
+    """Whether this process uses the compiled kernels (None: as ``$RELOC_KERNELS`` says).
+    For a program's start: ``reloc query`` of one image turns them off, since loading
+    numba costs a one-shot query more than the kernels save it."""
+    _SETTING[0] = on
+    _resolved.cache_clear()
+
+
+@functools.cache
+def _resolved() -> bool:
+    on = _SETTING[0]
+    if on is None:
+        on = os.environ.get(KERNELS_ENV, "").lower() != "numpy"
+    return bool(on) and _numba() is not None
+
+
 def enabled() -> bool:
-    """Whether the compiled kernels are used (numba installed, not disabled by
-    ``$RELOC_KERNELS`` or, in this thread, by ``numpy_twins``)."""
-    return (not getattr(_THREAD, "numpy", False)
-            and os.environ.get(KERNELS_ENV, "").lower() != "numpy" and _numba() is not None)
+    """Whether the compiled kernels are used (numba installed, the process's setting,
+    ``use``, and not in this thread ``numpy_twins``)."""
+    return not getattr(_THREAD, "numpy", False) and _resolved()
+
+
+def load() -> bool:
+    """Load (or compile) the kernels now if they are used; whether they are."""
+    if enabled():
+        _compiled()
+        return True
+    return False
 
 
 @contextlib.contextmanager

@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO, Union
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from reloc.core.errors import FormatError, SequenceError
 
@@ -355,6 +354,8 @@ def interpolate_poses(
         out[todo, :3] = traj.positions_xyz[a] + w[:, None] * (
             traj.positions_xyz[b] - traj.positions_xyz[a]
         )
+        from scipy.spatial.transform import Rotation, Slerp  # 0.5 s to import: only here
+
         rots = Rotation.from_quat(traj.quats_xyzw)
         for k, (ia, ib, wk) in enumerate(zip(a, b, w, strict=True)):
             slerp = Slerp([0.0, 1.0], rots[[ia, ib]])

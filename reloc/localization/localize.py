@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from reloc.core import kernels
 from reloc.core.camera import Camera
 from reloc.core.geometry import (
     RelativePose,
@@ -268,6 +269,7 @@ class Localizer:
         self.camera = camera or data.camera
         self.retriever = Retriever(data, self.config.retrieval) if retrieval else None
         self.shard: str | None = None  # the map's name in a ``reloc.localization.mapset.MapSet``
+        self.kernels = kernels.load()  # compiled now (if used), not in the first query
 
     def with_config(self, config: LocalizeConfig) -> Localizer:
         """A Localizer with other settings sharing this one's map and retrieval index
