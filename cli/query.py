@@ -225,6 +225,7 @@ def query_cmd(images, map_path, server, token_file, from_list, camera, retrieval
             from reloc.core import kernels
 
             kernels.use(False)
+            ctx.call_on_close(lambda: kernels.use(None))  # (a command run in-process)
         client = None
         if scheduler is not None:  # open while the results are read; closed with the command
             stack = contextlib.ExitStack()

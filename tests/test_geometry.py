@@ -269,14 +269,12 @@ def test_refine_pose_scales_residuals_by_sigma():
     assert res.inliers[0] and not res.inliers[1] and res.inliers[2:].all()
 
 
-def test_refine_pose_compiled_equals_numpy(kernel_mode):
-    """The compiled Gauss-Newton loop (normal equations, Cholesky step, rotation update)
-    and the numpy one refine to the same pose (to rounding) with the same inliers, with
-    weights, sigmas and outliers; so does the PnP refinement."""
-    from reloc.core import kernels
+def test_refine_pose_rejects_outliers_and_recovers_the_pose():
+    """The robust refinement (weights, per-point sigmas, 10 % gross outliers) starts 5 cm
+    and ~2 degrees off and ends at the true pose with the outliers out; PnP + RANSAC on
+    the same points too."""
     from reloc.core.geometry import refine_pose
 
-    assert kernels.enabled(), "numba is part of the test extra"
     rng = np.random.default_rng(5)
     R0 = Rotation.from_rotvec([0.05, -0.1, 0.02]).as_matrix()
     t0 = np.array([0.1, -0.05, 0.2])
@@ -289,23 +287,13 @@ def test_refine_pose_compiled_equals_numpy(kernel_mode):
     sigma, weights = 1.2 ** rng.integers(0, 8, 400), rng.uniform(0.3, 1.0, 400)
     R1 = Rotation.from_rotvec([0.02, 0.03, -0.01]).as_matrix() @ R0
     t1 = t0 + np.array([0.03, 0.02, -0.04])
-    out = {}
-    for mode in ("numba", "numpy"):
-        kernel_mode(mode)
-        out[mode] = refine_pose(X, uv, K, R1, t1, sigma_px=sigma, weights=weights, chi2=9.0)
-    a, b = out["numba"], out["numpy"]
-    assert np.array_equal(a.inliers, b.inliers) and not a.inliers[:40].any()
-    assert a.inliers[40:].mean() > 0.95
-    np.testing.assert_allclose(a.R_cam_world, b.R_cam_world, atol=1e-10)
-    np.testing.assert_allclose(a.t_cam_world, b.t_cam_world, atol=1e-10)
-    np.testing.assert_allclose(a.cov, b.cov, rtol=1e-8)
+    a = refine_pose(X, uv, K, R1, t1, sigma_px=sigma, weights=weights, chi2=9.0)
+    assert not a.inliers[:40].any() and a.inliers[40:].mean() > 0.95
+    assert rotation_error_deg(a.R_cam_world, R0) < 0.1
+    assert np.linalg.norm(a.t_cam_world - t0) < 0.005
     assert 0 < a.position_std_m < 0.05
-    pnp = {}
-    for mode in ("numba", "numpy"):
-        kernel_mode(mode)
-        pnp[mode] = solve_pnp(X, uv, K, ransac_px=3.0)
-    a, b = pnp["numba"], pnp["numpy"]
-    assert np.array_equal(a.inliers, b.inliers) and len(a.inliers) > 300
-    np.testing.assert_allclose(a.R_cam_world, b.R_cam_world, atol=1e-10)
-    np.testing.assert_allclose(a.t_cam_world, b.t_cam_world, atol=1e-10)
+    pnp = solve_pnp(X, uv, K, ransac_px=3.0)
+    assert len(pnp.inliers) > 300 and not np.isin(np.arange(40), pnp.inliers).any()
+    assert rotation_error_deg(pnp.R_cam_world, R0) < 0.1
+    assert np.linalg.norm(pnp.t_cam_world - t0) < 0.005
     assert np.linalg.norm(a.t_cam_world - t0) < 0.01

@@ -80,50 +80,6 @@ def best_two_projected(X, dir_m, level_m, log_depth_m, m_desc, R, t, centre, fx,
 
 
 @_jit
-def normal_equations(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta):  # pragma: no cover
-    H = np.zeros((6, 6))
-    g = np.zeros(6)
-    J = np.zeros((2, 6))
-    n_used = 0
-    for i in range(X.shape[0]):
-        if not use[i]:
-            continue
-        x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
-        y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
-        z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
-        if not z > 1e-6:
-            continue
-        n_used += 1
-        iz = 1.0 / z
-        xz, yz = x * iz, y * iz
-        s = sig[i]
-        ru = (fx * xz + cx - uv[i, 0]) / s
-        rv = (fy * yz + cy - uv[i, 1]) / s
-        e = np.sqrt(ru * ru + rv * rv)
-        w = (1.0 if e <= delta else delta / max(e, 1e-12)) * w_pt[i]
-        J[0, 0] = -fx * xz * yz / s
-        J[0, 1] = fx * (1.0 + xz * xz) / s
-        J[0, 2] = -fx * yz / s
-        J[0, 3] = fx * iz / s
-        J[0, 4] = 0.0
-        J[0, 5] = -fx * xz * iz / s
-        J[1, 0] = -fy * (1.0 + yz * yz) / s
-        J[1, 1] = fy * xz * yz / s
-        J[1, 2] = fy * xz / s
-        J[1, 3] = 0.0
-        J[1, 4] = fy * iz / s
-        J[1, 5] = -fy * yz * iz / s
-        for a in range(6):
-            g[a] += w * (J[0, a] * ru + J[1, a] * rv)
-            for b in range(a, 6):
-                H[a, b] += w * (J[0, a] * J[0, b] + J[1, a] * J[1, b])
-    for a in range(6):
-        for b in range(a):
-            H[a, b] = H[b, a]
-    return H, g, n_used
-
-
-@_jit
 def best_reprojecting(q_idx, X, uv, R, t, fx, fy, cx, cy, n_query):  # pragma: no cover
     n = q_idx.shape[0]
     err = np.empty(n, np.float32)
@@ -322,84 +278,6 @@ def ic_moments(level, xs, ys, umax, out):  # pragma: no cover - compiled
             m01 += v * s
         out[i, 0] = np.float32(m10)
         out[i, 1] = np.float32(m01)
-
-
-@_jit
-def _rotation_of(w):  # pragma: no cover - compiled
-    # Rodrigues: the rotation matrix of the rotation vector w (as cv2.Rodrigues)
-    theta = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    R = np.eye(3)
-    if theta < 2.220446049250313e-16:
-        return R
-    kx, ky, kz = w[0] / theta, w[1] / theta, w[2] / theta
-    c, s = np.cos(theta), np.sin(theta)
-    c1 = 1.0 - c
-    R[0, 0] = c + c1 * kx * kx
-    R[0, 1] = c1 * kx * ky - s * kz
-    R[0, 2] = c1 * kx * kz + s * ky
-    R[1, 0] = c1 * kx * ky + s * kz
-    R[1, 1] = c + c1 * ky * ky
-    R[1, 2] = c1 * ky * kz - s * kx
-    R[2, 0] = c1 * kx * kz - s * ky
-    R[2, 1] = c1 * ky * kz + s * kx
-    R[2, 2] = c + c1 * kz * kz
-    return R
-
-
-@_jit
-def _solve_spd6(H, g):  # pragma: no cover - compiled
-    # x with H x = g for a symmetric positive definite H (Cholesky); ok False otherwise
-    n = H.shape[0]
-    L = np.zeros((n, n))
-    x = np.zeros(n)
-    for j in range(n):
-        d = H[j, j]
-        for k in range(j):
-            d -= L[j, k] * L[j, k]
-        if not d > 0.0:
-            return x, False
-        L[j, j] = np.sqrt(d)
-        for i in range(j + 1, n):
-            s = H[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = s / L[j, j]
-    y = np.zeros(n)
-    for i in range(n):
-        s = g[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(n - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return x, True
-
-
-@_jit
-def gauss_newton(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta, iterations
-                 ):  # pragma: no cover - compiled
-    # reloc.core.geometry._gauss_newton's loop: normal equations, step, left update
-    R = R.copy()
-    t = t.copy()
-    for _ in range(iterations):
-        H, g, n_used = normal_equations(X, uv, sig, w_pt, use, R, t, fx, fy, cx, cy, delta)
-        if n_used < 4:
-            break
-        for a in range(6):
-            H[a, a] += 1e-9
-        step, ok = _solve_spd6(H, g)
-        if not ok:
-            break
-        step = -step
-        dR = _rotation_of(step[:3])
-        R = dR @ R
-        t = dR @ t + step[3:]
-        if np.abs(step).max() < 1e-7:
-            return R, t, True
-    return R, t, False
 
 
 @_jit

@@ -16,8 +16,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from reloc.core import kernels
-
 # ----------------------------------------------------------------------- rotations
 # (no scipy here: the build workers import this module, and scipy costs them ~0.3 s)
 
@@ -393,8 +391,6 @@ def _gauss_newton(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarra
     """Up to ``iterations`` Gauss-Newton steps of the Huber-weighted (at ``delta``),
     sigma-scaled reprojection error of the points ``use``; returns the pose and whether
     the last step was below 0.1 urad / 0.1 um."""
-    if kernels.enabled():  # the same steps, the whole loop compiled
-        return kernels.gauss_newton(X, uv, sig, wts, use, R, t, K, delta, iterations)
     for _ in range(iterations):
         Xc, r = _residuals(X, uv, sig, R, t, K)
         ok = use & np.isfinite(r).all(axis=1)
@@ -468,9 +464,6 @@ def _information(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarray
                  use: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
     """J^T diag(wts) J (6, 6) of the sigma-scaled residuals of the points ``use`` (all in
     front of the camera): the normal equations without a robust kernel."""
-    if kernels.enabled():
-        return kernels.normal_equations(np.ascontiguousarray(X), np.ascontiguousarray(uv),
-                                        sig, wts, use, R, t, K, np.inf)[0]
     Xc, _ = _residuals(X[use], uv[use], sig[use], R, t, K)
     J = _jacobian(Xc, sig[use], K)
     return J.T @ (J * np.repeat(wts[use], 2)[:, None])

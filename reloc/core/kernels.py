@@ -1,5 +1,4 @@
-"""Compiled inner loops of ORB extraction, retrieval and verification, when numba is
-installed (``reloc[fast]``).
+"""Compiled inner loops of ORB extraction, retrieval and verification (numba).
 
 Each kernel has a numpy twin in the module that uses it and gives the same answers
 (tested against it): the grid detector's FAST scores (OpenCV's own), spread and
@@ -125,36 +124,6 @@ def best_two_projected(X: np.ndarray, dir_m: np.ndarray, level_m: np.ndarray,
     run_shared(lambda lo, hi: _compiled().best_two_projected(*args, lo, hi, *out), n,
                parts=threads)
     return out
-
-
-def normal_equations(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,
-                     use: np.ndarray, R_cam_world: np.ndarray, t_cam_world: np.ndarray,
-                     K: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """Gauss-Newton normal equations (H (6, 6), g (6,)) of the Huber-weighted,
-    sigma-scaled reprojection residuals of the world points X (N, 3) where ``use`` and in
-    front of the camera (z > 1e-6), for the left perturbation (rotation vector, then
-    translation), and the number of points used."""
-    H, g, n = _compiled().normal_equations(
-        X, uv, sig, w_pt, use, R_cam_world, t_cam_world, float(K[0, 0]), float(K[1, 1]),
-        float(K[0, 2]), float(K[1, 2]), float(delta))
-    return H, g, int(n)
-
-
-def gauss_newton(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, w_pt: np.ndarray,
-                 use: np.ndarray, R_cam_world: np.ndarray, t_cam_world: np.ndarray,
-                 K: np.ndarray, delta: float, iterations: int
-                 ) -> tuple[np.ndarray, np.ndarray, bool]:
-    """``reloc.core.geometry._gauss_newton`` in one compiled loop (its numpy twin; the same
-    steps to rounding): up to ``iterations`` steps on ``normal_equations``, each solved
-    by Cholesky, the rotation updated on the left by the step's rotation vector; the
-    pose and whether the last step was below 1e-7."""
-    R, t, converged = _compiled().gauss_newton(
-        np.ascontiguousarray(X, np.float64), np.ascontiguousarray(uv, np.float64),
-        np.ascontiguousarray(sig, np.float64), np.ascontiguousarray(w_pt, np.float64),
-        np.ascontiguousarray(use, np.bool_), np.ascontiguousarray(R_cam_world, np.float64),
-        np.ascontiguousarray(t_cam_world, np.float64).reshape(3), float(K[0, 0]),
-        float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(delta), int(iterations))
-    return R, t, bool(converged)
 
 
 def best_reprojecting(q_idx: np.ndarray, points_world: np.ndarray, points_px: np.ndarray,

@@ -14,7 +14,7 @@ Kinds (``INDEX_KINDS``; ``DEFAULT_INDEX`` = ``"ivf"``; named in ``reloc.retrieva
     majority vote); a query scans the ``nprobe`` lists with the nearest
     centroids exactly (full 256-bit Hamming), and only those. The centroid search is
     faiss' (a small index); the lists are scanned in place by
-    ``reloc.core.kernels.ivf_scan`` (numba, ``reloc[fast]``) over the stored layout -- the
+    ``reloc.core.kernels.ivf_scan`` (numba) over the stored layout -- the
     descriptors grouped by list and the row of each -- which a map of format version 3
     keeps memory-mapped (its only copy of the descriptors), so loading reads the
     centroids only. Each query keeps its k nearest by (distance, row). Without the
