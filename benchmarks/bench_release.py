@@ -36,15 +36,19 @@ from benchmarks.common import (
 SEQUENCES = ("rgbd_dataset_freiburg1_xyz", "rgbd_dataset_freiburg3_teddy")
 HOLDOUT_EVERY = 5
 
-# Runs inside either version: only the API both have (build_map, read_map, Localizer).
+# Runs inside either version: the public API both have (build_map, load_localizer), and
+# the query input and image reader where each version keeps them.
 WORKER = r"""
 import json, sys, tempfile
 from pathlib import Path
 import numpy as np
-from reloc.build.builder import build_map
-from reloc.io.images import read_gray
-from reloc.localization.localize import LocalizeConfig, Localizer, QueryInput
-from reloc.mapfile.mapdb import read_map
+from reloc import build_map, load_localizer
+try:
+    from reloc.io.images import read_gray
+    from reloc.localization.localize import QueryInput
+except ImportError:  # a release before the subpackages
+    from reloc.images import read_gray
+    from reloc.localize import QueryInput
 
 data_dir, every = Path(sys.argv[1]), int(sys.argv[2])
 out = []
@@ -54,8 +58,8 @@ with tempfile.TemporaryDirectory() as tmp:
         for k in range(every):
             path = build_map(seq, Path(tmp) / f"{name}-{k}.h5", holdout_every=every,
                              holdout_offset=k, jobs=2, index="ivf").path
-            data = read_map(path)
-            loc = Localizer(data, LocalizeConfig())
+            loc = load_localizer(path)
+            data = loc.data
             for i in range(len(data.heldout)):
                 gt = data.heldout.t_world_cam[i]
                 if not np.isfinite(gt).all():

@@ -67,11 +67,31 @@ def enabled() -> bool:
 
 
 def load() -> bool:
-    """Load (or compile) the kernels now if they are used; whether they are."""
-    if enabled():
-        _compiled()
-        return True
-    return False
+    """Load the kernels now if they are used (whether they are): the module, and every
+    compiled version of each kernel that numba's disk cache holds, so that no first call
+    pays for loading one (~50 ms in a first query otherwise)."""
+    if not enabled():
+        return False
+    _preload(_compiled())
+    return True
+
+
+@functools.cache
+def _preload(module: Any) -> None:
+    from numba.core.registry import CPUDispatcher
+
+    for fn in vars(module).values():
+        if not isinstance(fn, CPUDispatcher) or fn._cache is None:
+            continue
+        try:  # numba's cache index: the signatures compiled before for this CPU (private)
+            magic = fn.targetctx.codegen().magic_tuple()
+            signatures = [key[0] for key in fn._cache._cache_file._load_index()
+                          if key[1] == magic]
+        except Exception:  # noqa: BLE001 - another numba: the first call loads it instead
+            continue
+        for sig in signatures:
+            with contextlib.suppress(Exception):
+                fn.compile(sig)  # loaded from the cache, not compiled
 
 
 @contextlib.contextmanager
