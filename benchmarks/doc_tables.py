@@ -185,11 +185,16 @@ def readme_speed(results: Results) -> tuple[str, list[str]]:
     q = results("query")
     b = {r["jobs"]: r for r in results("build")["rows"]}
     ex = [r for r in results("extract")["rows"] if r["detector"] == "grid"]
+    shot = q["oneshot"]
     rows = [
-        [f"a query, {q['map_frames']:,}-frame synthetic map",
-         f"{ms(q['index']['median_ms'])} ms (p95 {ms(q['index']['p95_ms'])})",
-         f"exact retrieval {ms(q['exact']['median_ms'])} ms; numpy, 1 thread "
-         f"{ms(q['index_numpy_1_thread']['median_ms'])} ms"],
+        [f"a query, real fr1_xyz / fr3_teddy frames, {q['map_frames']:,}-frame map",
+         f"{ms(q['default']['median_ms'])} ms (p95 {ms(q['default']['p95_ms'])})",
+         f"without numba {ms(q['no_numba']['median_ms'])} ms; exact retrieval "
+         f"{ms(q['exact']['median_ms'])} ms"],
+        ["`reloc query IMAGE --map MAP.h5`, a new process",
+         f"{shot['reloc query']['median_s']:.2f} s wall",
+         f"python importing cv2, numpy, h5py, faiss and opening the map: "
+         f"{shot['bare python']['median_s']:.2f} s"],
         ["ORB extraction, one real frame, one core",
          " / ".join(f"{ms(r['median_ms'])} ms" for r in ex),
          " / ".join(short_sequence(r["sequence"]) for r in ex)],
@@ -273,23 +278,34 @@ def poses(results: Results) -> tuple[str, list[str]]:
 
 def query(results: Results) -> tuple[str, list[str]]:
     q = results("query")
-    labels = [("exact", "exact (every map frame matched in full)"),
-              ("index", "index (ivf), the default: compiled kernels, 2 threads"),
-              ("index_numpy_1_thread", "index, numpy kernels, one pipeline thread")]
+    labels = [("default", "the default: compiled kernels (numba), 2 threads"),
+              ("no_numba", "without numba: faiss scans the lists, numpy the rest"),
+              ("exact", "exact retrieval (every map frame matched in full)")]
     rows = []
     for key, label in labels:
         r = q[key]
-        rows.append([label, str(r["n"]), str(r["localized"]), str(r["wrong_place"]),
-                     ms(r["median_ms"]), ms(r["p95_ms"]),
-                     f"{1000 * r['median_trans_err_m']:.2f} mm",
+        rows.append([label, str(r["n"]), str(r["localized"]), ms(r["median_ms"]),
+                     ms(r["p95_ms"]), f"{1000 * r['median_trans_err_m']:.2f} mm",
                      f"{r['median_rot_err_deg']:.3f}°"])
-    header = ["retrieval", "queries", "localized", "wrong place", "median ms", "p95 ms",
-              "median trans. error", "median rot. error"]
+    header = ["variant", "queries", "localized", "median ms", "p95 ms", "median trans. error",
+              "median rot. error"]
+    gap, first, shot = q["answers_default_vs_no_numba"], q["first_query"], q["oneshot"]
+    same = "the same" if gap["same_localized_set"] else "different"
     extra = "\n\n" + wrap(
-        f"On the same queries: the default is {q['speedup']:.1f}× faster than exact "
-        f"retrieval (median {ms(q['index_same_queries']['median_ms'])} ms on those "
-        f"{q['index_same_queries']['n']}) and {q['speedup_over_numpy_1_thread']:.1f}× "
-        f"faster than the numpy kernels on one thread.")
+        f"In the same run the default is {q['speedup_over_no_numba']:.2f}× faster than the "
+        f"pipeline without numba ({same} localized queries, poses at most "
+        f"{gap['max_trans_diff_mm']:.3f} mm / {gap['max_rot_diff_deg']:.4f}° apart) and "
+        f"{q['speedup_over_exact']:.0f}× faster than exact retrieval on its "
+        f"{q['exact']['n']} queries (default {ms(q['default_same_queries']['median_ms'])} ms "
+        f"on those). The first query of a new process took {ms(first['first_ms'])} ms, "
+        f"{first['first_over_median']:.2f}× the median of the next 20 "
+        f"({ms(first['median_rest_ms'])} ms; the map loads in {first['load_s']:.2f} s, numba's "
+        f"kernels included). `reloc query` of one image in a new process: "
+        f"{shot['reloc query']['median_s']:.2f} s wall (median of "
+        f"{len(shot['bare python']['runs_s'])}; the query "
+        f"{ms(shot['reloc query']['query_median_ms'])} ms), "
+        f"{shot['ratio']:.2f}× a bare python that imports cv2, numpy, h5py and faiss and opens "
+        f"the map ({shot['bare python']['median_s']:.2f} s).")
     return table(header, rows) + extra, ["query"]
 
 
@@ -297,8 +313,7 @@ def query_stages(results: Results) -> tuple[str, list[str]]:
     q = results("query")
     stages = ["extract", "retrieve", "match", "verify", "pose"]
     rows = [[label] + [ms(q[key]["stage_median_ms"][s]) for s in stages]
-            for key, label in [("index", "default"),
-                               ("index_numpy_1_thread", "numpy kernels, one thread"),
+            for key, label in [("default", "default"), ("no_numba", "without numba"),
                                ("exact", "exact retrieval")]]
     return table(["median ms per stage"] + stages, rows), ["query"]
 

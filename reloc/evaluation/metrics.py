@@ -5,7 +5,7 @@ JSON-ready dicts; none reads files or knows about maps. Missing values are NaN
 in the inputs and ``None`` (JSON ``null``) in the outputs, so an empty set of
 queries gives ``None`` statistics instead of an exception or a NaN in JSON.
 
-Definitions (the README copies them)
+Definitions (docs/evaluation.md copies them)
 ------------------------------------
 * **Translation error** of an estimated pose: the Euclidean distance in metres
   between the estimated and the ground-truth camera centre (``t_world_cam``),

@@ -2,7 +2,7 @@
 
 Files
 -----
-``summary.json``              the numbers (keys in README, section "Evaluation")
+``summary.json``              the numbers (keys in docs/cli.md, "summary.json")
 ``per_query.csv``             one row per query (``QueryRecord.row``)
 ``per_query.jsonl``           per query the ``reloc query --json`` object plus an
                               ``evaluation`` block (errors, recall hit, false accept)

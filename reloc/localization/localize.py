@@ -172,7 +172,7 @@ class Localization:
         return self.status == STATUS_LOCALIZED
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON schema documented in README (section "JSON output")."""
+        """The JSON schema documented in docs/cli.md ("JSON output")."""
 
         def rel(rp: RelativePose | None, with_h: bool) -> dict[str, Any] | None:
             if rp is None:

@@ -58,7 +58,7 @@ neighbours were found, ``rows`` is -1 and the distance is ``MISSING_DISTANCE``
 (257, more than any 256-bit Hamming distance).
 
 Choices and their measurements (``python -m benchmarks.bench_retrieval``; the figures
-are in benchmarks/results/retrieval*.json and README "Performance"): nprobe 3 is the
+are in benchmarks/results/retrieval*.json and docs/performance.md): nprobe 3 is the
 default trade of recall against time; ``per_frame`` shrinks the index but loses a third
 of the exact neighbours; faiss' binary HNSW and multi-hash indexes were measured and
 rejected (more memory or slower for the same recall).
