@@ -299,10 +299,11 @@ def solve_pnp(
     if refine:
         X, uv = obj.reshape(-1, 3), img.reshape(-1, 2)
         for _ in range(2):
-            # least squares on the inliers: Gauss-Newton from the RANSAC pose
-            n = len(inl)
-            R, t, _ = _gauss_newton(X[inl], uv[inl], np.ones(n), np.ones(n), np.ones(n, bool),
-                                    R, t, K, np.inf, 10)
+            # least squares on the inliers from the RANSAC pose (OpenCV's Levenberg-Marquardt;
+            # bench_libraries: the pose of our Gauss-Newton to 0.001 mm, faster)
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None,
+                                              cv2.Rodrigues(R)[0], t.reshape(3, 1).copy())
+            R, t = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
             err = reprojection_errors_px(X, uv, K, R, t)
             new = np.flatnonzero(err <= ransac_px)
             if len(new) < 4:
