@@ -6,7 +6,7 @@ is imported on first use. Tasks return a ``RelocError`` rather than raise it, an
 retried (``TASK_RETRIES``) only when their worker is lost; a task that still fails is a
 ``SchedulerError``, never a dropped result.
 
-Build: ``extract`` runs ``_buildworker.run_chunk`` (the local build's per-frame code, so
+Build: ``extract`` runs ``reloc.features.frames.run_chunk`` (the local build's per-frame code, so
 the same map) as one task per chunk of frames; the workers read the images at the paths
 the client gives, or get their bytes from the client (``send_images``).
 

@@ -85,6 +85,8 @@ def run_demo(
     notify: called with a line of text before each step (e.g. to print it)."""
     from reloc.build.builder import build_map, default_jobs
     from reloc.evaluation.report import write_report
+    from reloc.io.images import read_gray
+    from reloc.localization.localize import QueryInput, load_localizer
     from reloc.synth import synthesize_sequence
 
     t0 = time.perf_counter()
@@ -109,7 +111,10 @@ def run_demo(
     build_map(seq_dir, map_path, holdout_every=holdout_every, holdout_offset=0,
               jobs=min(default_jobs(), 4), index=index_kind)
     say("localizing the held-out frames")
-    result = evaluate(seq_dir, map_path, config=config, progress=progress)
+    localizer = load_localizer(map_path, config)
+    # one untimed query first: on a fresh install numba compiles its kernels in it
+    localizer.localize(QueryInput(read_gray(seq_dir / localizer.data.heldout.rgb[0])))
+    result = evaluate(seq_dir, localizer, progress=progress)
     say(f"writing {report_dir}")
     write_report(result, report_dir, plots=plots)
     return DemoResult(out_dir=out_dir, sequence_dir=seq_dir, map_path=map_path,
