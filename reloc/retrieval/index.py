@@ -546,6 +546,12 @@ class IVFIndex(DescriptorIndex):
     def _search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         m = len(q)
         nlist = len(self._offsets) - 1
+        from reloc.core import kernels
+
+        if not kernels.enabled():  # faiss finds the lists and scans a copy of them
+            ivf = self._faiss_ivf()
+            ivf.nprobe = self.nprobe
+            return ivf.search(q, k)
         with _single_thread_if(m * nlist < 50_000_000):
             _, lists = self._index.search(q, min(self.nprobe, nlist))
         lists = np.asarray(lists, np.int64)
@@ -559,12 +565,6 @@ class IVFIndex(DescriptorIndex):
             if check is not None:
                 check(starts, ends)
         codes, rows = _raw(codes), _raw(rows)
-        from reloc.core import kernels
-
-        if not kernels.enabled():  # faiss scans a copy of the same lists
-            ivf = self._faiss_ivf()
-            ivf.nprobe = self.nprobe
-            return ivf.search(q, k)
         qw, cw = q.view(np.uint64), codes.view(np.uint64)
         threads = min(get_num_threads(), m // _SCAN_MIN_QUERIES)
         if threads <= 1:
