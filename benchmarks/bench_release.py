@@ -1,15 +1,16 @@
 """This version against an earlier release on the interleaved protocol, query by query.
 
-    python -m benchmarks.bench_release [--ref 9fa8207] [--data ../shared/data]
+    python -m benchmarks.bench_release [--ref 6eaded1] [--data ../shared/data]
 
 The earlier release is checked out with ``git worktree`` into a temporary folder and run
 in a subprocess (its own code, imported from there); both versions build their maps of
 the shared fr1_xyz and fr3_teddy with every 5th frame held out at each of the 5 offsets
 (each with its own default ORB settings) and localize every held-out frame with their
 default pipeline (index retrieval). Printed per sequence: localized, median / p90
-translation and rotation error of both, and the ratio now / then of the medians with a
-95 % paired bootstrap interval (queries resampled with replacement, the same resample for
-both).
+translation and rotation error and the median query time of both, and the ratio now / then
+of the medians with a 95 % paired bootstrap interval (queries resampled with replacement,
+the same resample for both). The two versions run one after the other, so the ratio of
+query times carries the host's drift between them.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ with tempfile.TemporaryDirectory() as tmp:
                                             gt_t_world_cam=gt))
                 te = r.gt["trans_err_m"] if r.localized else None
                 re = r.gt["rot_err_deg"] if r.localized else None
-                out.append([name, int(data.heldout.index[i]), te, re])
+                out.append([name, int(data.heldout.index[i]), te, re, r.timings_ms["total"]])
 print(json.dumps(out))
 """
 
@@ -80,8 +81,8 @@ def run_version(code_dir: Path, data: Path, env_extra: dict[str, str]) -> dict:
                           *SEQUENCES], env=env, check=True, capture_output=True, text=True,
                          cwd=tempfile.gettempdir())
     rows = json.loads(res.stdout.strip().splitlines()[-1])
-    return {(r[0], r[1]): (np.nan if r[2] is None else r[2], np.nan if r[3] is None else r[3])
-            for r in rows}
+    return {(r[0], r[1]): (np.nan if r[2] is None else r[2], np.nan if r[3] is None else r[3],
+                           r[4]) for r in rows}
 
 
 def paired_ratio(a: np.ndarray, b: np.ndarray, n: int = 2000, seed: int = 0):
@@ -95,7 +96,7 @@ def paired_ratio(a: np.ndarray, b: np.ndarray, n: int = 2000, seed: int = 0):
 def main(argv: list[str] | None = None) -> None:
     configure_process()
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ref", default="9fa8207", help="the earlier release (a git ref)")
+    ap.add_argument("--ref", default="6eaded1", help="the earlier release (a git ref)")
     ap.add_argument("--data", type=Path, default=shared_data_dir())
     ap.add_argument("--out", type=Path, default=RESULTS_DIR / "release.json")
     args = ap.parse_args(argv)
@@ -124,8 +125,10 @@ def main(argv: list[str] | None = None) -> None:
                          "median_cm": 100 * np.nanmedian(v[:, 0]),
                          "p90_cm": 100 * np.nanpercentile(v[:, 0], 90),
                          "median_deg": np.nanmedian(v[:, 1]),
-                         "p90_deg": np.nanpercentile(v[:, 1], 90)})
-        for col, what in ((0, "median translation error"), (1, "median rotation error")):
+                         "p90_deg": np.nanpercentile(v[:, 1], 90),
+                         "median_ms": float(np.median(v[:, 2]))})
+        for col, what in ((0, "median translation error"), (1, "median rotation error"),
+                          (2, "median query time")):
             r, lo, hi = paired_ratio(a[:, col], b[:, col])
             ratios.append({"sequence": short, "quantity": what, "now_over_then": r,
                            "ci95_low": lo, "ci95_high": hi})

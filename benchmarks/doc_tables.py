@@ -246,8 +246,8 @@ def release(results: Results) -> tuple[str, list[str]]:
     err = {(r["sequence"], r["version"]): r for r in d["rows"]}
     rows = []
     for r in d["ratios"]:
-        key = "cm" if "translation" in r["quantity"] else "deg"
-        unit = " cm" if key == "cm" else "°"
+        key, unit = (("cm", " cm") if "translation" in r["quantity"] else
+                     ("ms", " ms") if "time" in r["quantity"] else ("deg", "°"))
         now = [v for (s, ver), v in err.items() if s == r["sequence"] and ver == "now"][0]
         then = [v for (s, ver), v in err.items() if s == r["sequence"] and ver != "now"][0]
         rows.append([short_sequence(r["sequence"]), r["quantity"],
@@ -537,6 +537,65 @@ def example_report(results: Results) -> tuple[str, list[str]]:
     return table(["summary.json", "value"], rows), [EXAMPLE_REPORT]
 
 
+def libraries(results: Results) -> tuple[str, list[str]]:
+    lib = results("libraries")
+    w = lib["whole_query_speedup_of_ours"]
+    scan, rad, pose = lib["list_scan"], lib["radius_search"], lib["pose"]
+    ck = lib["checksums"]["methods"]
+    fr1, fr3 = "fr1_xyz", "fr3_teddy"
+
+    def both(key: str) -> str:
+        return f"{w[fr1][key]:.2f}× / {w[fr3][key]:.2f}×"
+
+    sm, rm = scan["ms_per_query"], rad["ms_per_call_median"]
+    fm = pose["refine"]["ms_per_call_median"]
+    spatial = "scipy.spatial, on top of reloc query's imports"
+
+    def first(d: dict, prefix: str) -> float:
+        return next(v for k, v in d.items() if k.startswith(prefix))
+
+    rows = [
+        ["inverted-list scan (numba) / faiss `IndexBinaryIVF`",
+         f"{first(sm, 'scan only: reloc numba ivf_scan, 1'):.1f} / "
+         f"{first(sm, 'scan only: faiss search_preassigned, 1'):.1f} ms per query",
+         both("list scan: numba ivf_scan over faiss (numba elsewhere)"),
+         "kept: scans the map's lists in place; faiss needs its own copy "
+         f"({scan['faiss_owning_lists']['s_per_1e8_descriptors_extrapolated']:.0f} s per 10^8 "
+         "descriptors), which breaks the 10^5-frame open time; without numba faiss scans a copy"],
+        ["search by projection (numba) / numpy + `cKDTree`", "",
+         both("projection search: numba kernel over numpy + cKDTree"), "kept"],
+        ["radius search `_BandTable` / `cKDTree.query_ball_point` (no numba)",
+         f"{first(rm, 'reloc _BandTable'):.1f} / {first(rm, 'cKDTree.query_ball_point, 1'):.1f} "
+         "ms per call", both("no numba: _BandTable over cKDTree"),
+         "kept (cKDTree is the tests' oracle; `scipy.spatial` costs a one-shot query "
+         f"{lib['import_cost'][spatial]['added_s']:.2f} s of imports)"],
+        ["PnP's least-squares step (Gauss-Newton) / `cv2.solvePnPRefineLM`", "", "",
+         "replaced by OpenCV (the same pose to 0.001 mm, faster)"],
+        ["robust pose refinement (Huber, sigma per level) / OpenCV LM, PoseLib",
+         f"{first(fm, 'reloc refine_pose'):.2f} / {first(fm, 'OpenCV'):.2f} / "
+         f"{first(fm, 'PoseLib'):.2f} ms per call",
+         both("PnP/refine: reloc's GN over OpenCV (numba elsewhere)") + " (OpenCV), "
+         + both("PnP/refine: reloc's GN over PoseLib (numba elsewhere)") + " (PoseLib)",
+         "kept for now (numpy; its compiled twin is gone): the libraries are faster and as "
+         "accurate; the covariance work of the next issue decides"],
+        ["block checksum mul64-v1 / xxh3-64 / crc32c",
+         f"{ck['mul64-v1, numba']['MB_per_s']:,.0f} / "
+         f"{ck['xxh3_64 per block (seed = block)']['MB_per_s']:,.0f} / "
+         f"{ck['crc32c per block (google-crc32c, c)']['MB_per_s']:,.0f} MB/s", "",
+         "kept: the format of every stored map; costs nothing per query"],
+    ]
+    header = ["our code / the library", "per call", "whole query, library / ours (fr1 / fr3)",
+              "verdict"]
+    scipy_s = lib["import_cost"]["scipy.spatial.transform, on top of reloc query's imports"]
+    extra = "\n\n" + wrap(
+        "Quaternion and rotation conversions equal scipy's `Rotation` to rounding (bitwise "
+        "for quaternion to matrix, near 180° included) and stay ours: scipy.spatial.transform "
+        f"adds {scipy_s['added_s']:.2f} s to a one-shot query's imports. numba as a whole: "
+        f"the query is {both('numba everywhere over the best no-numba path')} faster with it "
+        "than on the best path without it.")
+    return table(header, rows) + extra, ["libraries"]
+
+
 TABLES: dict[str, Callable[[Results], tuple[str, list[str]]]] = {
     "readme-protocols": readme_protocols,
     "readme-speed": readme_speed,
@@ -547,6 +606,7 @@ TABLES: dict[str, Callable[[Results], tuple[str, list[str]]]] = {
     "poses": poses,
     "query": query,
     "query-stages": query_stages,
+    "libraries": libraries,
     "extract": extract,
     "build": build,
     "growth": growth,
