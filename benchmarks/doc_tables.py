@@ -187,14 +187,12 @@ def readme_speed(results: Results) -> tuple[str, list[str]]:
     ex = [r for r in results("extract")["rows"] if r["detector"] == "grid"]
     shot = q["oneshot"]
     rows = [
-        [f"a query, real fr1_xyz / fr3_teddy frames, {q['map_frames']:,}-frame map",
+        [f"a query (real frames, {q['map_frames']:,}-frame map)",
          f"{ms(q['default']['median_ms'])} ms (p95 {ms(q['default']['p95_ms'])})",
-         f"without numba {ms(q['no_numba']['median_ms'])} ms; exact retrieval "
-         f"{ms(q['exact']['median_ms'])} ms"],
-        ["`reloc query IMAGE --map MAP.h5`, a new process",
+         f"no numba {ms(q['no_numba']['median_ms'])} ms; exact {ms(q['exact']['median_ms'])} ms"],
+        ["`reloc query IMAGE --map MAP.h5`",
          f"{shot['reloc query']['median_s']:.2f} s wall",
-         f"python importing cv2, numpy, h5py, faiss and opening the map: "
-         f"{shot['bare python']['median_s']:.2f} s"],
+         f"`python -c` opening the map: {shot['bare python']['median_s']:.2f} s"],
         ["ORB extraction, one real frame, one core",
          " / ".join(f"{ms(r['median_ms'])} ms" for r in ex),
          " / ".join(short_sequence(r["sequence"]) for r in ex)],
