@@ -458,7 +458,7 @@ def _scan_pool() -> Any:
     """Threads for the list scan (the kernel releases the GIL), made on first use."""
     from concurrent.futures import ThreadPoolExecutor
 
-    return ThreadPoolExecutor(max_workers=8, thread_name_prefix="reloc-ivf-scan")
+    return ThreadPoolExecutor(max_workers=usable_cores(), thread_name_prefix="reloc-ivf-scan")
 
 
 def _raw(a: Any) -> np.ndarray:
