@@ -289,12 +289,7 @@ def bench_list_scan(localizer: Any, queries: list, knn: int, rounds: int, n_nump
             zip(cuts[:-1], cuts[1:], strict=True)))
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
-    twin = getattr(ix, "_scan_numpy", None)  # the numpy twin (gone once faiss replaced it)
-    no_numba = "numpy twin" if twin is not None else "faiss copy of the lists"
-
-    def scan_numpy(i: int) -> Any:
-        _, s, e = pre[i]
-        return twin(descs[i], codes, rows, s, e, knn)
+    no_numba = "faiss copy of the lists"
 
     def scan_faiss(i: int, threads: int) -> Any:
         with omp_threads(threads):
@@ -312,7 +307,7 @@ def bench_list_scan(localizer: Any, queries: list, knn: int, rounds: int, n_nump
         "search: reloc numba, 1 thread": (lambda i: our_search(descs[i], 1), False),
         "search: reloc numba, 2 threads": (lambda i: our_search(descs[i], 2), False),
         f"search: reloc without numba ({no_numba}), 1 thread": (
-            lambda i: our_search(descs[i], 1, "numpy"), twin is not None),
+            lambda i: our_search(descs[i], 1, "numpy"), False),
         "search: faiss IndexBinaryIVF, 1 thread": (lambda i: faiss_full(descs[i], 1), False),
         "search: faiss IndexBinaryIVF, 2 threads": (lambda i: faiss_full(descs[i], 2), False),
         "search: faiss knn_hamming per probed list (no copy), 1 thread": (
@@ -322,8 +317,6 @@ def bench_list_scan(localizer: Any, queries: list, knn: int, rounds: int, n_nump
         "scan only: faiss search_preassigned, 1 thread": (lambda i: scan_faiss(i, 1), False),
         "scan only: faiss search_preassigned, 2 threads": (lambda i: scan_faiss(i, 2), False),
         "centroid search (both), 1 thread": (quantizer, False)}
-    if twin is not None:
-        methods["scan only: reloc numpy twin"] = (scan_numpy, True)
     times: dict[str, list[float]] = {k: [] for k in methods}
     for fn, _ in methods.values():  # warm-up (numba load, caches)
         fn(0)
@@ -344,8 +337,7 @@ def bench_list_scan(localizer: Any, queries: list, knn: int, rounds: int, n_nump
         outs = {"faiss search": sort_knn(*faiss_full(q, 1)),
                 "faiss search_preassigned": sort_knn(*scan_faiss(i, 1)),
                 "faiss knn_hamming per list (no copy)": zero_copy(q)}
-        if i < n_numpy or twin is None:
-            outs[f"reloc without numba ({no_numba})"] = our_search(q, 1, "numpy")
+        outs[f"reloc without numba ({no_numba})"] = our_search(q, 1, "numpy")
         ivf.nprobe = max(1, nprobe - 1)
         outs["planted: faiss with nprobe - 1"] = sort_knn(*faiss_full(q, 1))
         ivf.nprobe = min(nprobe, len(offsets) - 1)
@@ -755,26 +747,14 @@ def _agreement(results: dict[str, list], ref: str, calls: list[dict], n_inl: Cal
 
 def bench_pose(cap: Capture, size: tuple[int, int], rounds: int) -> dict[str, Any]:
     from reloc.core.geometry import refine_pose, solve_pnp
-    from reloc.core.kernels import numpy_twins
 
-    def twins(fn: Callable) -> Callable:
-        def run(*a: Any, **kw: Any) -> Any:
-            with numpy_twins():
-                return fn(*a, **kw)
-        return run
-
-    from reloc.core import kernels
-
-    gn = "numba" if hasattr(kernels, "gauss_newton") else "numpy"  # (the kernel may be gone)
     pnp_methods = {
-        f"reloc solve_pnp (cv2 RANSAC + GN, {gn})": solve_pnp,
-        **({"reloc solve_pnp, numpy": twins(solve_pnp)} if gn == "numba" else {}),
+        "reloc solve_pnp (cv2 RANSAC + LM)": solve_pnp,
         "OpenCV solvePnPRansac + solvePnPRefineLM": pnp_opencv,
         "PoseLib estimate_absolute_pose": lambda *a, **kw: pnp_poselib(*a, size=size, **kw),
     }
     ref_methods = {
-        f"reloc refine_pose (Huber, sigma, GN {gn})": refine_pose,
-        **({"reloc refine_pose, numpy": twins(refine_pose)} if gn == "numba" else {}),
+        "reloc refine_pose (Huber, sigma, GN numpy)": refine_pose,
         "OpenCV solvePnPRefineLM rounds": refine_opencv,
         "PoseLib refine_absolute_pose (Huber) rounds": (
             lambda *a, **kw: refine_poselib(*a, size=size, **kw)),
@@ -1262,7 +1242,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=RESULTS_DIR / "libraries.json")
     ap.add_argument("--rounds", type=int, default=2, help="timed passes per micro-benchmark")
     ap.add_argument("--numpy-queries", type=int, default=8,
-                    help="queries for the (slow) numpy twin of the list scan")
+                    help="queries for the slower no-numba list scans")
     ap.add_argument("--e2e-passes", type=int, default=3,
                     help="passes over the held-out frames per map in the end-to-end run")
     ap.add_argument("--oneshot-runs", type=int, default=3)
