@@ -328,11 +328,13 @@ def _skew(X: np.ndarray) -> np.ndarray:
 class RefinedPose:
     """A refined cam_from_world pose, its inlier mask and its uncertainty.
 
-    ``cov`` (6, 6): covariance of the left perturbation (rotation vector rad, then
-    translation m, both of the camera-from-world transform) from the inliers'
-    information matrix, scaled by their reduced chi-square (so that it reflects the
-    observed scatter); ``position_std_m``: the largest standard deviation of the camera
-    centre along any direction.
+    ``cov`` (6, 6): covariance of the perturbation (w, v) -- rotation vector rad, then
+    translation m -- of the refinement, X_cam' = exp(w) X_cam + v (camera frame), from the
+    inliers' information matrix (``refine_pose``). ``pose_cov`` is the same uncertainty of
+    the camera-to-world pose, as a robot's state estimator takes it (ROS
+    PoseWithCovariance): order (x, y, z, rx, ry, rz), the camera centre in the world frame
+    (m), then the rotation vector of a perturbation of R_world_cam about the world axes
+    (rad). It does not depend on where the world origin is.
     """
 
     R_cam_world: np.ndarray
@@ -341,64 +343,141 @@ class RefinedPose:
     cov: np.ndarray
 
     @property
+    def pose_cov(self) -> np.ndarray:
+        return pose_cov_world(self.cov, self.R_cam_world)
+
+    @property
+    def position_cov_m2(self) -> np.ndarray:
+        """(3, 3) covariance of the camera centre in the world frame, m^2."""
+        return self.pose_cov[:3, :3]
+
+    @property
     def position_std_m(self) -> float:
-        # camera centre C = -R^T t; dC = R^T([t]_x w - v) for the perturbation (w, v)
-        J = self.R_cam_world.T @ np.hstack([_skew(self.t_cam_world[None])[0],
-                                            -np.eye(3)])
-        c = J @ self.cov @ J.T
-        return float(np.sqrt(max(np.linalg.eigvalsh(c).max(), 0.0)))
+        """The largest standard deviation of the camera centre along any direction."""
+        return largest_std(self.position_cov_m2)
+
+    @property
+    def rotation_std_deg(self) -> float:
+        """The largest standard deviation of the rotation about any axis, degrees."""
+        return float(np.degrees(largest_std(self.pose_cov[3:, 3:])))
 
 
-def _jacobian(Xu: np.ndarray, su: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(2n, 6) d(residual / sigma) / d(w, v) at camera-frame points Xu (n, 3) with
-    sigmas su (n,), for the left perturbation X_cam' = exp(w) X_cam + v."""
+def pose_cov_world(cov_cam: np.ndarray, R_cam_world: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of the camera-to-world pose, order (x, y, z, rx, ry, rz) (see
+    ``RefinedPose``), from ``cov_cam``, that of the perturbation (w, v) with
+    R' = exp(w) R, t' = exp(w) t + v of the cam_from_world pose (R, t). The camera centre
+    C = -R^T t moves by dC = -R^T v (exp(w) cancels: C' = -R^T exp(-w)(exp(w) t + v)), the
+    world-frame rotation of R_world_cam = R^T by -R^T w."""
+    cov_cam = np.asarray(cov_cam, np.float64)
+    if not np.isfinite(cov_cam).all():
+        return np.full((6, 6), np.inf)
+    Rt = np.asarray(R_cam_world, np.float64).T
+    J = np.zeros((6, 6))
+    J[:3, 3:] = -Rt
+    J[3:, :3] = -Rt
+    out = J @ cov_cam @ J.T
+    return 0.5 * (out + out.T)
+
+
+def largest_std(cov: np.ndarray) -> float:
+    """sqrt of the largest eigenvalue of a covariance (inf when it is not finite)."""
+    cov = np.asarray(cov, np.float64)
+    if not np.isfinite(cov).all():
+        return float("inf")
+    return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
+
+
+# Kinect-style depth noise: sigma_z = k z^2 (Khoshelham & Elberink 2012: ~1.5 mm at 1 m,
+# 4 cm at 5 m for the Kinect v1 that recorded TUM RGB-D and 7-Scenes). A physical figure of
+# the sensor, not fitted to any of our data.
+DEPTH_NOISE_PER_M = 0.0015
+
+
+def depth_point_cov_world(points_cam: np.ndarray, sigma_px: np.ndarray, fx: float, fy: float,
+                          R_world_cam: np.ndarray, *,
+                          depth_noise_per_m: float = DEPTH_NOISE_PER_M) -> np.ndarray:
+    """(N, 3, 3) covariance (m^2, world frame) of 3D points back-projected from depth:
+    points_cam (N, 3) in the frame of the camera that measured them (rotations
+    R_world_cam (N, 3, 3) or (3, 3)), a depth error sigma_z = k z^2 along the pixel's ray
+    (X = z (x_n, y_n, 1), so dX = (X / z) dz) and the keypoint's pixel error sigma_px
+    (N,) across it (z sigma_px / f)."""
+    Xc = np.asarray(points_cam, np.float64).reshape(-1, 3)
+    z = Xc[:, 2]
+    sig = np.broadcast_to(np.asarray(sigma_px, np.float64), z.shape)
+    ray = Xc / z[:, None]
+    cov = (depth_noise_per_m * z * z)[:, None, None] ** 2 * (ray[:, :, None] * ray[:, None, :])
+    cov[:, 0, 0] += (z * sig / fx) ** 2
+    cov[:, 1, 1] += (z * sig / fy) ** 2
+    R = np.asarray(R_world_cam, np.float64)
+    return R @ cov @ np.swapaxes(R, -1, -2)
+
+
+def _projection_jacobian(Xc: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(n, 2, 3) d(pixel) / d(camera-frame point) of the pinhole projection."""
     fx, fy = K[0, 0], K[1, 1]
-    x, y, iz = Xu[:, 0], Xu[:, 1], 1.0 / Xu[:, 2]
-    xz, yz = x * iz, y * iz
+    iz = 1.0 / Xc[:, 2]
+    P = np.zeros((len(Xc), 2, 3))
+    P[:, 0, 0] = fx * iz
+    P[:, 0, 2] = -fx * Xc[:, 0] * iz * iz
+    P[:, 1, 1] = fy * iz
+    P[:, 1, 2] = -fy * Xc[:, 1] * iz * iz
+    return P
+
+
+def _jacobian(Xu: np.ndarray, W: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(2n, 6) d(whitened residual) / d(w, v) at camera-frame points Xu (n, 3), with the
+    residuals' whitening matrices W (n, 2, 2), for X_cam' = exp(w) X_cam + v."""
+    P = _projection_jacobian(Xu, K)
     J = np.empty((len(Xu), 2, 6))
-    J[:, 0, 0] = -fx * xz * yz
-    J[:, 0, 1] = fx * (1.0 + xz * xz)
-    J[:, 0, 2] = -fx * yz
-    J[:, 0, 3] = fx * iz
-    J[:, 0, 4] = 0.0
-    J[:, 0, 5] = -fx * xz * iz
-    J[:, 1, 0] = -fy * (1.0 + yz * yz)
-    J[:, 1, 1] = fy * xz * yz
-    J[:, 1, 2] = fy * xz
-    J[:, 1, 3] = 0.0
-    J[:, 1, 4] = fy * iz
-    J[:, 1, 5] = -fy * yz * iz
-    J /= su[:, None, None]
-    return J.reshape(-1, 6)
+    J[:, :, 3:] = P
+    J[:, :, :3] = -P @ _skew(Xu)  # d(exp(w) X)/dw = -[X]_x
+    return (W @ J).reshape(-1, 6)
 
 
-def _residuals(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, R: np.ndarray, t: np.ndarray,
-               K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points (N, 3) and sigma-scaled pixel residuals (N, 2) (+inf rows
-    behind the camera)."""
+def _pixel_residuals(X: np.ndarray, uv: np.ndarray, R: np.ndarray, t: np.ndarray,
+                     K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (N, 3) and pixel residuals (N, 2) (+inf rows behind the camera)."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     Xc = X @ R.T + t
     z = Xc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.stack([fx * Xc[:, 0] / z + cx - uv[:, 0],
-                      fy * Xc[:, 1] / z + cy - uv[:, 1]], axis=1) / sig[:, None]
+                      fy * Xc[:, 1] / z + cy - uv[:, 1]], axis=1)
     r[~(z > 1e-6)] = np.inf
     return Xc, r
 
 
-def _gauss_newton(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarray,
+def _whitening(Xc: np.ndarray, sig: np.ndarray, point_cov: np.ndarray | None, R: np.ndarray,
+               K: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) W with W^T W = S^-1, S the covariance of a point's pixel residual: the
+    keypoint's sigma_px^2 I plus, with ``point_cov`` (N, 3, 3, world frame), the map
+    point's uncertainty projected into the image at camera-frame positions Xc."""
+    n = len(Xc)
+    if point_cov is None:
+        W = np.zeros((n, 2, 2))
+        W[:, 0, 0] = W[:, 1, 1] = 1.0 / sig
+        return W
+    P = _projection_jacobian(np.where(Xc[:, 2:3] > 1e-6, Xc, [0.0, 0.0, 1.0]), K) @ R
+    S = P @ point_cov @ np.swapaxes(P, 1, 2)
+    S[:, 0, 0] += sig ** 2
+    S[:, 1, 1] += sig ** 2
+    return np.linalg.inv(np.linalg.cholesky(S))
+
+
+def _gauss_newton(X: np.ndarray, uv: np.ndarray, W: np.ndarray, wts: np.ndarray,
                   use: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, delta: float,
                   iterations: int) -> tuple[np.ndarray, np.ndarray, bool]:
     """Up to ``iterations`` Gauss-Newton steps of the Huber-weighted (at ``delta``),
-    sigma-scaled reprojection error of the points ``use``; returns the pose and whether
-    the last step was below 0.1 urad / 0.1 um."""
+    whitened (``W``) reprojection error of the points ``use``; returns the pose and
+    whether the last step was below 0.1 urad / 0.1 um."""
     for _ in range(iterations):
-        Xc, r = _residuals(X, uv, sig, R, t, K)
+        Xc, r = _pixel_residuals(X, uv, R, t, K)
         ok = use & np.isfinite(r).all(axis=1)
         if ok.sum() < 4:
             break
-        Xu, ru, su = Xc[ok], r[ok], sig[ok]
-        J = _jacobian(Xu, su, K)
+        Xu, Wu = Xc[ok], W[ok]
+        ru = (Wu @ r[ok][:, :, None])[:, :, 0]
+        J = _jacobian(Xu, Wu, K)
         e = np.linalg.norm(ru, axis=1)
         w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[ok]
         wr = np.repeat(w, 2)
@@ -420,54 +499,96 @@ def refine_pose(
     points_world: np.ndarray, points_px: np.ndarray, K: np.ndarray, R_cam_world: np.ndarray,
     t_cam_world: np.ndarray, *, sigma_px: np.ndarray | float = 1.0, chi2: float = 5.991,
     weights: np.ndarray | float = 1.0, rounds: int = 3, iterations: int = 3,
+    point_cov_world: np.ndarray | None = None,
 ) -> RefinedPose:
     """Robust Gauss-Newton refinement of a cam_from_world pose (ORB-SLAM's pose
-    optimisation): residuals scaled by ``sigma_px`` per point (the keypoint's
-    pyramid scale), a Huber kernel at sqrt(chi2), and ``rounds`` rounds that each
-    re-classify points as inliers (squared scaled residual <= chi2) and refine on
-    them. Points behind the camera are outliers. ``weights`` (per point) scale each
-    point's share of the cost (e.g. 1/n for n observations of one keypoint).
+    optimisation): a Huber kernel at sqrt(chi2), and ``rounds`` rounds that each
+    re-classify points as inliers and refine on them. A point is an inlier when its
+    pixel residual, scaled by ``sigma_px`` (per point: the keypoint's pyramid scale), has
+    a squared norm <= chi2; points behind the camera are outliers. ``weights`` (per point)
+    scale each point's share of the cost (e.g. 1/n for n observations of one keypoint).
 
-    points_world (N, 3) metres, points_px (N, 2) undistorted pixels. Returns the
-    pose and inlier mask (N,) bool of the last round (``RefinedPose``).
+    ``point_cov_world`` (N, 3, 3), m^2: the uncertainty of each 3D point (its noise
+    model, ``reloc.core.camera.depth_point_cov``). Projected into the image at the
+    current pose and added to sigma_px^2, it weighs each residual by its whole
+    uncertainty (a noisy far point counts less) and enters the covariance. It does not
+    change which points are inliers.
+
+    The covariance (``RefinedPose.cov``) is the inverse information matrix of the
+    whitened residuals of the inliers, times their reduced chi-square (so that it
+    follows the scatter observed, whatever the absolute scale of the noise given).
+
+    points_world (N, 3) metres, points_px (N, 2) undistorted pixels.
     """
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
     uv = np.asarray(points_px, np.float64).reshape(-1, 2)
     sig = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma_px, np.float64), (len(X),)))
     wts = np.ascontiguousarray(np.broadcast_to(np.asarray(weights, np.float64), (len(X),)))
+    pcov = (None if point_cov_world is None
+            else np.asarray(point_cov_world, np.float64).reshape(-1, 3, 3))
     R = np.asarray(R_cam_world, np.float64).copy()
     t = np.asarray(t_cam_world, np.float64).reshape(3).copy()
     delta = np.sqrt(chi2)
     inl = np.ones(len(X), bool)
     for _ in range(rounds):
-        R, t, converged = _gauss_newton(X, uv, sig, wts, inl, R, t, K, delta, iterations)
-        _, r = _residuals(X, uv, sig, R, t, K)
+        W = _whitening(X @ R.T + t, sig, pcov, R, K)
+        R, t, converged = _gauss_newton(X, uv, W, wts, inl, R, t, K, delta, iterations)
+        _, r = _pixel_residuals(X, uv, R, t, K)
         with np.errstate(invalid="ignore"):
-            new_inl = (r ** 2).sum(axis=1) <= chi2
+            new_inl = (r ** 2).sum(axis=1) / sig ** 2 <= chi2
         settled = converged and np.array_equal(new_inl, inl)
         inl = new_inl
         if settled or inl.sum() < 4:  # (converged on the same inliers: no round would move)
             break
-    cov = np.full((6, 6), np.inf)
-    if inl.sum() >= 4:
-        _, r = _residuals(X, uv, sig, R, t, K)
-        info = _information(X, uv, sig, wts, inl, R, t, K)
-        dof = max(2 * float(wts[inl].sum()) - 6, 1.0)
-        try:
-            cov = np.linalg.inv(info) * float(
-                (wts[inl] * (r[inl] ** 2).sum(axis=1)).sum()) / dof
-        except np.linalg.LinAlgError:
-            pass
-    return RefinedPose(R, t, inl, cov)
+    return RefinedPose(R, t, inl, _covariance(X, uv, sig, pcov, wts, inl, R, t, K))
 
 
-def _information(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarray,
-                 use: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """J^T diag(wts) J (6, 6) of the sigma-scaled residuals of the points ``use`` (all in
-    front of the camera): the normal equations without a robust kernel."""
-    Xc, _ = _residuals(X[use], uv[use], sig[use], R, t, K)
-    J = _jacobian(Xc, sig[use], K)
-    return J.T @ (J * np.repeat(wts[use], 2)[:, None])
+def pose_covariance(points_world: np.ndarray, points_px: np.ndarray, K: np.ndarray,
+                    R_cam_world: np.ndarray, t_cam_world: np.ndarray, *,
+                    sigma_px: np.ndarray | float = 1.0,
+                    point_cov_world: np.ndarray | None = None) -> np.ndarray:
+    """(6, 6) covariance of the perturbation (w, v) of a cam_from_world pose from the
+    given correspondences (all inliers), as ``refine_pose`` computes it for its own."""
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    uv = np.asarray(points_px, np.float64).reshape(-1, 2)
+    sig = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma_px, np.float64), (len(X),)))
+    pcov = (None if point_cov_world is None
+            else np.asarray(point_cov_world, np.float64).reshape(-1, 3, 3))
+    R = np.asarray(R_cam_world, np.float64)
+    t = np.asarray(t_cam_world, np.float64).reshape(3)
+    _, r = _pixel_residuals(X, uv, R, t, K)
+    use = np.isfinite(r).all(axis=1)
+    return _covariance(X, uv, sig, pcov, np.ones(len(X)), use, R, t, K)
+
+
+def pose_difference(R_a: np.ndarray, t_a: np.ndarray, R_b: np.ndarray, t_b: np.ndarray
+                    ) -> np.ndarray:
+    """(6,) perturbation (w, v) that takes cam_from_world pose b to pose a
+    (R_a = exp(w) R_b, t_a = exp(w) t_b + v), the parametrisation of ``RefinedPose.cov``."""
+    dR = np.asarray(R_a, np.float64) @ np.asarray(R_b, np.float64).T
+    w = cv2.Rodrigues(dR)[0].reshape(3)
+    v = np.asarray(t_a, np.float64).reshape(3) - dR @ np.asarray(t_b, np.float64).reshape(3)
+    return np.concatenate([w, v])
+
+
+def _covariance(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, pcov: np.ndarray | None,
+                wts: np.ndarray, use: np.ndarray, R: np.ndarray, t: np.ndarray,
+                K: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of (w, v) from the inliers ``use`` (see ``refine_pose``); inf
+    with fewer than 4."""
+    if use.sum() < 4:
+        return np.full((6, 6), np.inf)
+    Xc, r = _pixel_residuals(X[use], uv[use], R, t, K)
+    W = _whitening(Xc, sig[use], None if pcov is None else pcov[use], R, K)
+    J = _jacobian(Xc, W, K)
+    info = J.T @ (J * np.repeat(wts[use], 2)[:, None])
+    rw = (W @ r[:, :, None])[:, :, 0]
+    dof = max(2 * float(wts[use].sum()) - 6, 1.0)
+    scale = float((wts[use] * (rw ** 2).sum(axis=1)).sum()) / dof
+    try:
+        return np.linalg.inv(info) * scale
+    except np.linalg.LinAlgError:
+        return np.full((6, 6), np.inf)
 
 
 # ------------------------------------------------------------- homography / essential

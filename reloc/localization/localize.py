@@ -34,6 +34,7 @@ import copy
 import dataclasses
 import json
 import logging
+import math
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,11 +45,14 @@ import numpy as np
 from reloc.core import kernels
 from reloc.core.camera import Camera
 from reloc.core.geometry import (
+    DEPTH_NOISE_PER_M,
     RelativePose,
     axis_angle,
     cam_from_world_to_tum,
     essential_pose,
     homography_pose,
+    largest_std,
+    pose_covariance,
     pose_errors,
     quat_angle_deg,
     relative_rotation,
@@ -72,6 +76,8 @@ logger = logging.getLogger(__name__)
 STATUS_LOCALIZED = "localized"
 STATUS_NO_MATCH = "no_match"
 MAX_TWO_VIEW_POINTS = 200  # correspondences used for the homography and essential matrix
+CHI2_3DOF_95 = 7.815  # the 95 % quantile of chi-square with 3 degrees of freedom
+MAX_POSITION_STD_M = 0.05 / math.sqrt(CHI2_3DOF_95)  # (LocalizeConfig.max_position_std_m)
 
 
 @dataclass(frozen=True)
@@ -94,7 +100,19 @@ class LocalizeConfig:
     homography_ransac_px: float = 3.0
     essential_ransac_px: float = 1.0
     retrieval: str = "index"  # "index" or "exact"
-    hypothesis_max_depth_m: float = 4.0  # farther map points form no hypothesis (depth noise)
+    # farther map points form no hypothesis; no limit: the noise model weighs them instead
+    hypothesis_max_depth_m: float = math.inf
+    # the map points' depth noise sigma_z = k z^2 (k per metre; 0: pixel noise only), in the
+    # refinement's weights and covariance (``reloc.core.geometry.DEPTH_NOISE_PER_M``)
+    depth_noise_per_m: float = DEPTH_NOISE_PER_M
+    # the map's own pose error (1 sigma, m, each axis), added to the position covariance: a
+    # pose is only as good as the map poses it is measured against. Chosen on the
+    # development split (fr1_xyz, docs/evaluation.md) so that 95 % ellipsoids hold 94 %.
+    map_pose_std_m: float = 0.006
+    # acceptance besides min_inliers: the camera centre's 1-sigma (worst axis, map error
+    # included) at most this. A pose whose 95 % ellipsoid (sqrt(7.815) sigma, chi-square
+    # with 3 dof) reaches past 5 cm cannot claim the protocols' 5 cm: 5 / 2.80 = 1.79 cm.
+    max_position_std_m: float = MAX_POSITION_STD_M
     local_map: bool = True  # verify against the mapped views near the pose (else one view)
     local_map_frames: int = 6  # mapped views projected into the query
     search_radii_px: tuple[float, ...] = (10.0, 3.0)  # projection search windows, in turn
@@ -108,6 +126,10 @@ class LocalizeConfig:
             raise ValueError("top_k >= 1, min_matches >= 4 and min_inliers >= 4 are required")
         if not self.hypothesis_max_depth_m > 0:
             raise ValueError("hypothesis_max_depth_m must be > 0 (inf for no limit)")
+        if (self.depth_noise_per_m < 0 or self.map_pose_std_m < 0
+                or not self.max_position_std_m > 0):
+            raise ValueError("depth_noise_per_m >= 0, map_pose_std_m >= 0 and "
+                             "max_position_std_m > 0 are required")
         if self.min_hypothesis_inliers < 4:
             raise ValueError("min_hypothesis_inliers must be >= 4")
         if not 0.0 <= self.min_match_ratio <= 1.0:
@@ -152,7 +174,28 @@ class Localization:
     accepted_by: str = ""  # "local_map" or "best_view": which inlier count decided
     t_world_cam: np.ndarray | None = None
     reproj_rmse_px: float | None = None
-    position_std_m: float | None = None  # 1-sigma uncertainty of the camera centre (worst axis)
+    # (6, 6) covariance of the camera-to-world pose, order (x, y, z, rx, ry, rz): the camera
+    # centre in the world frame (m), then a rotation vector about the world axes (rad); the
+    # map's pose error (``LocalizeConfig.map_pose_std_m``) included
+    pose_cov: np.ndarray | None = None
+    # acceptance figures of the final pose (``Localizer.acceptance``)
+    checks: dict[str, float] | None = None
+
+    @property
+    def position_cov_m2(self) -> np.ndarray | None:
+        """(3, 3) covariance of the camera centre in the world frame, m^2."""
+        return None if self.pose_cov is None else self.pose_cov[:3, :3]
+
+    @property
+    def position_std_m(self) -> float | None:
+        """1-sigma uncertainty of the camera centre along its worst axis, m."""
+        return None if self.pose_cov is None else largest_std(self.pose_cov[:3, :3])
+
+    @property
+    def rotation_std_deg(self) -> float | None:
+        """1-sigma uncertainty of the rotation about its worst axis, degrees."""
+        return (None if self.pose_cov is None
+                else math.degrees(largest_std(self.pose_cov[3:, 3:])))
     homography: RelativePose | None = None
     essential: RelativePose | None = None
     pnp_relative_R: np.ndarray | None = None  # R_q_m from the PnP pose and the map pose
@@ -197,6 +240,9 @@ class Localization:
                 "quat_world_cam_xyzw": self.t_world_cam[3:].tolist(),
                 "reproj_rmse_px": self.reproj_rmse_px,
                 "position_std_m": self.position_std_m,
+                "rotation_std_deg": self.rotation_std_deg,
+                "position_cov_m2": self.position_cov_m2,
+                "pose_cov": self.pose_cov,
                 "relative_rotation_deg": (None if self.pnp_relative_R is None else
                                           axis_angle(self.pnp_relative_R)[1]),
             }
@@ -215,6 +261,7 @@ class Localization:
             "n_verified": self.n_verified,
             "n_local_frames": self.n_local_frames,
             "accepted_by": self.accepted_by or None,
+            "checks": self.checks,
             "homography": rel(self.homography, True),
             "essential": rel(self.essential, False),
             "homography_vs_essential_deg": disagree,
@@ -254,6 +301,7 @@ class _Verified:
     hypothesis_inliers: int
     result: LocalMapResult
     owner: Localizer  # whose map the candidate is a frame of
+    checks: dict[str, float] = field(default_factory=dict)  # ``Localizer.acceptance``
 
 
 
@@ -335,7 +383,7 @@ class Localizer:
                 best = verified[-1]
                 base.update(best.owner._best_view_fields(best, n_kp),
                             n_local_frames=best.result.n_frames,
-                            position_std_m=best.result.position_std_m)
+                            pose_cov=best.owner.pose_cov(best.result), checks=best.checks)
                 reason = (f"too few inliers (best view {best.result.n_inliers} < "
                           f"{cfg.min_inliers})")
                 return best.owner._answer(query, watch, STATUS_NO_MATCH, reason, **base)
@@ -362,7 +410,7 @@ class Localizer:
             accepted_by="local_map" if self.config.local_map else "best_view",
             t_world_cam=t_world_cam,
             reproj_rmse_px=self._rmse(best.result, feats),
-            position_std_m=best.result.position_std_m,
+            pose_cov=self.pose_cov(best.result), checks=best.checks,
             homography=hom, essential=ess,
             pnp_relative_R=relative_rotation(self.data.frames.t_world_cam[best.cand.frame],
                                              t_world_cam),
@@ -456,6 +504,11 @@ class Localizer:
             if v is None:
                 reason = reason or "too few inliers (no candidate gave a PnP pose)"
                 continue
+            v.checks = owner.acceptance(feats, v)
+            failed = owner.failed_check(v.checks)
+            if failed and v.result.n_inliers >= cfg.min_inliers:
+                reason = reason or f"pose rejected ({failed})"
+                continue
             out.append(v)
             if v.result.n_inliers >= max(cfg.stop_inliers, cfg.min_inliers):
                 break
@@ -497,16 +550,56 @@ class Localizer:
         seed = np.stack([near.query_idx[hyp.inliers], near.map_rows[hyp.inliers],
                          near.distances[hyp.inliers]], axis=1)
         if not cfg.local_map:
+            rows, qi = near.map_rows[hyp.inliers], near.query_idx[hyp.inliers]
+            cov = pose_covariance(
+                X[hyp.inliers], feats.undist[qi], K, hyp.R_cam_world, hyp.t_cam_world,
+                sigma_px=self.data.orb_config.scale_factor ** feats.octave[qi].astype(float),
+                point_cov_world=self._point_cov(rows))
             inl = np.ones(len(seed), bool)
-            res = LocalMapResult(hyp.R_cam_world, hyp.t_cam_world, seed[:, :2], inl, 1)
+            res = LocalMapResult(hyp.R_cam_world, hyp.t_cam_world, seed[:, :2], inl, 1, cov)
             return _Verified(cand, hyp.n_inliers, res, self)
         frames = localmap.local_frames(self.data, hyp.t_world_cam, cand.frame,
                                        max_frames=cfg.local_map_frames)
         res = localmap.verify(feats, self.data, frames, seed, hyp.R_cam_world, hyp.t_cam_world,
                               K, (self.camera.width, self.camera.height),
                               radii_px=cfg.search_radii_px, max_distance=cfg.max_distance,
-                              inlier_px=cfg.pnp_ransac_px, threads=cfg.threads)
+                              inlier_px=cfg.pnp_ransac_px, threads=cfg.threads,
+                              depth_noise_per_m=cfg.depth_noise_per_m or None)
         return _Verified(cand, hyp.n_inliers, res, self)
+
+    def _point_cov(self, rows: np.ndarray) -> np.ndarray | None:
+        """The noise model's covariance of map points ``rows`` (None when it is off)."""
+        if not self.config.depth_noise_per_m:
+            return None
+        return localmap.map_point_cov(self.data, rows, self.config.depth_noise_per_m)
+
+    def pose_cov(self, res: LocalMapResult) -> np.ndarray:
+        """(6, 6) camera-to-world covariance of a verified pose (``Localization.pose_cov``):
+        the refinement's, plus the map's own pose error ``map_pose_std_m`` on the position."""
+        cov = res.pose_cov.copy()
+        cov[:3, :3] += np.eye(3) * self.config.map_pose_std_m ** 2
+        return cov
+
+    def acceptance(self, feats: QueryFeatures, v: _Verified) -> dict[str, float]:
+        """The figures of a verified pose that acceptance reads (``failed_check``) or
+        reports: ``position_std_m`` (``pose_cov``) and ``inlier_cells`` (cells of an
+        8 x 6 grid over the image that hold an inlier: how widely the evidence spreads)."""
+        res = v.result
+        pts = feats.keypoints[res.inlier_pairs[:, 0], :2]
+        w, h = self.camera.width, self.camera.height
+        cells = (np.clip((pts[:, 0] * 8 / w).astype(np.int64), 0, 7) * 6
+                 + np.clip((pts[:, 1] * 6 / h).astype(np.int64), 0, 5))
+        return {"position_std_m": largest_std(self.pose_cov(res)[:3, :3]),
+                "inlier_cells": float(len(np.unique(cells)))}
+
+    def failed_check(self, checks: dict[str, float]) -> str:
+        """The acceptance check (besides ``min_inliers``) that ``checks`` fail, as a
+        phrase; "" when they pass."""
+        limit = self.config.max_position_std_m
+        if not checks["position_std_m"] <= limit:
+            return (f"position std {checks['position_std_m'] * 100:.1f} cm > "
+                    f"{limit * 100:.1f} cm")
+        return ""
 
     def relative_pose(self, feats: QueryFeatures, cand: Candidate
                       ) -> tuple[RelativePose | None, RelativePose | None]:

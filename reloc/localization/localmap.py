@@ -25,12 +25,19 @@ A PnP pose from one candidate view is checked against the mapped views near it:
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from reloc.core import kernels
-from reloc.core.geometry import cam_from_world, refine_pose, reprojection_errors_px
+from reloc.core.geometry import (
+    cam_from_world,
+    depth_point_cov_world,
+    largest_std,
+    pose_cov_world,
+    refine_pose,
+    reprojection_errors_px,
+)
 from reloc.mapfile.mapdb import MapData
 from reloc.retrieval.matching import hamming_distances
 
@@ -75,7 +82,17 @@ class LocalMapResult:
     pairs: np.ndarray
     inliers: np.ndarray
     n_frames: int
-    position_std_m: float = np.inf  # of the camera centre (``RefinedPose``)
+    # (6, 6) covariance of the refinement's perturbation (``reloc.core.geometry.RefinedPose``)
+    cov: np.ndarray = field(default_factory=lambda: np.full((6, 6), np.inf))
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        """(6, 6) camera-to-world covariance, order (x, y, z, rx, ry, rz) (``RefinedPose``)."""
+        return pose_cov_world(self.cov, self.R_cam_world)
+
+    @property
+    def position_std_m(self) -> float:
+        return largest_std(self.pose_cov[:3, :3])
 
     @property
     def n_inliers(self) -> int:
@@ -326,37 +343,67 @@ def _rotation_consistent(angle_q_deg: np.ndarray, angle_m_deg: np.ndarray) -> np
     return np.isin(b, top)
 
 
+def map_point_cov(data: MapData, rows: np.ndarray, depth_noise_per_m: float) -> np.ndarray:
+    """(R, 3, 3) world-frame covariance (m^2) of the 3D points of feature ``rows``: their
+    depth noise (``depth_noise_per_m`` z^2 along the ray) and their keypoint's pyramid
+    scale across it, in the camera of the frame that mapped them
+    (``reloc.core.geometry.depth_point_cov_world``)."""
+    rows = np.asarray(rows, np.int64)
+    frame = np.searchsorted(np.asarray(data.feature_offsets), rows, side="right") - 1
+    uniq, inv = np.unique(frame, return_inverse=True)
+    R_wc = np.empty((len(uniq), 3, 3))
+    f_xy = np.empty((len(uniq), 2))
+    for i, f in enumerate(uniq):
+        R_wc[i] = cam_from_world(np.asarray(data.frames.t_world_cam[f], np.float64))[0].T
+        K = data.frame_camera(int(f)).K
+        f_xy[i] = K[0, 0], K[1, 1]
+    octave, _ = data.features.octave_angle(rows)
+    sigma = data.orb_config.scale_factor ** octave.astype(np.float64)
+    pc = np.asarray(data.features.points_cam[rows], np.float64)
+    out = np.empty((len(rows), 3, 3))
+    for i in range(len(uniq)):
+        sel = inv == i
+        out[sel] = depth_point_cov_world(pc[sel], sigma[sel], f_xy[i, 0], f_xy[i, 1], R_wc[i],
+                                         depth_noise_per_m=depth_noise_per_m)
+    return out
+
+
 def verify(
     query: QueryFeatures, data: MapData, frames: np.ndarray, seed_pairs: np.ndarray,
     R_cam_world: np.ndarray, t_cam_world: np.ndarray, K: np.ndarray,
     image_size: tuple[int, int], *, radii_px: tuple[float, ...] = (10.0, 3.0),
     max_distance: int = 64, inlier_px: float = 3.0, threads: int = 1,
+    depth_noise_per_m: float | None = None,
 ) -> LocalMapResult:
     """Pool ``seed_pairs`` (P, 3) (query_idx, map_row, distance) -- the hypothesis'
     inlier matches -- with matches found by projection, refine, search again with
     each radius of ``radii_px`` in turn (see the module docstring). ``threads`` 2: the
-    searches are shared with a free pool thread (the same matches)."""
+    searches are shared with a free pool thread (the same matches).
+    ``depth_noise_per_m``: the map points' noise model (``map_point_cov``) weighs the
+    refinement and enters the covariance; None leaves only the keypoints' pixel noise."""
     sigma = data.orb_config.scale_factor ** query.octave.astype(np.float64)
     chi2 = float(inlier_px) ** 2
     R, t = np.asarray(R_cam_world, np.float64), np.asarray(t_cam_world, np.float64)
     seeds = np.asarray(seed_pairs, np.int64).reshape(-1, 3)
     pairs = seeds
     inl = np.ones(len(pairs), bool)
-    position_std = np.inf
+    cov = np.full((6, 6), np.inf)
     search = ProjectionSearch(query, data, frames, K, image_size, threads=threads)
     for radius in radii_px:
         found = search.search(R, t, radius_px=radius, max_distance=max_distance)
         pairs = best_reprojecting(np.concatenate([pairs[inl], found]), query, data, K, R, t)
         if len(pairs) < 6:
             break
+        pcov = (None if depth_noise_per_m is None
+                else map_point_cov(data, pairs[:, 1], depth_noise_per_m))
         ref = refine_pose(data.features.points_world[pairs[:, 1]], query.undist[pairs[:, 0]],
-                          K, R, t, sigma_px=sigma[pairs[:, 0]], chi2=chi2)
-        R, t, inl = ref.R_cam_world, ref.t_cam_world, ref.inliers
-        position_std = ref.position_std_m
+                          K, R, t, sigma_px=sigma[pairs[:, 0]], chi2=chi2,
+                          point_cov_world=pcov)
+        R, t, inl, cov = ref.R_cam_world, ref.t_cam_world, ref.inliers, ref.cov
     if len(pairs) < 6:
         inl = np.zeros(len(pairs), bool)
-        position_std = np.inf
-    return LocalMapResult(R, t, pairs[:, :2], inl, len(frames), position_std)
+        cov = np.full((6, 6), np.inf)
+    return LocalMapResult(R, t, pairs[:, :2], inl, len(frames), cov)
 
 
 def best_reprojecting(matches: np.ndarray, query: QueryFeatures, data: MapData, K: np.ndarray,
