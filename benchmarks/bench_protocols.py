@@ -1,5 +1,5 @@
-"""Every evaluation protocol of ../shared/PROTOCOLS.md on the shared frames, index and exact
-retrieval in the same run.
+"""Every evaluation protocol of ../shared/PROTOCOLS.md that the shared frames allow, index
+and exact retrieval in the same run.
 
     python -m benchmarks.bench_protocols [--data ../shared/data] [--protocols revisit,sparse,...]
         [--modes index,exact] [--set key=value ...] [--workdir DIR]
@@ -8,21 +8,32 @@ Protocols (each a split of one shared recording into map and query frames; the q
 never enter the map; maps built by ``reloc.build.builder.build_map`` as ``reloc build-map`` does):
 
 * ``revisit``: map the first half of the recording by time (``--range :T/2``), query every
-  frame of the second half (fr1_xyz, fr3_teddy).
-* ``sparse``: map every 20th frame of fr1_xyz (2 s apart) and every 10th of fr3_teddy
-  (0.67 s apart) (``--stride N``), query all others.
+  frame of the second half (fr1_xyz, fr3_teddy; 7-Scenes redkitchen seq-01: the first 125
+  of its 250 frames).
+* ``sparse``: map every N-th frame, N = 10, 20 and 30 (``--stride N``), query all others
+  (fr1_xyz, fr3_teddy).
+* ``wide``: wide baseline. Keyframes of the recording (fr3_teddy: each >= 15 degrees from
+  the last, as the camera turns around the teddy; fr1_xyz: 1 s apart, ground truth),
+  every other one mapped, the others queried (a folder of the keyframes in the workdir).
 * ``interleaved``: every 5th frame held out, at the 5 offsets (five maps per recording), so
   that every frame with ground truth is a query once; the index/exact ratio of the median
   errors with a 95 % paired bootstrap interval.
-* negatives: every frame of the *other* recording is queried against every map above
-  (the offset-0 map for interleaved); each one localized is a false accept.
+* negatives: every frame of *another* recording is queried against the revisit, sparse
+  and interleaved (offset 0) maps; each one localized is a false accept.
+Cross-recording is not run: ../shared has no second recording of one scene.
+
+The split: every default of ``LocalizeConfig`` that was chosen on data was chosen on
+fr1_xyz (the development split, ``split`` = dev); fr3_teddy and 7-Scenes (``test``) never
+informed one (docs/evaluation.md).
 
 Per protocol and mode: queries, localized, within 1 cm/1 deg ... 10 cm/10 deg (fractions of
 all queries), median / p90 / max errors, accepted queries worse than 25 cm or 10 deg and
-worse than 5 cm / 5 deg, latency median / p95, recall@1 by view overlap, and the ceiling:
-the queries that have a mapped view seeing >= 30 % of their depth points (ground truth).
-Every query is localized with the library's ``reloc.evaluate``, so the figures are
-``reloc evaluate``'s. Results: a table on stdout, JSON at ``--out``.
+worse than 5 cm / 5 deg, the covariance calibration (localized queries whose position error
+lies inside the 95 % ellipsoid of their covariance), latency median / p95, recall@1 by
+view overlap, and the ceiling: the queries that have a mapped view seeing >= 30 % of their
+depth points (ground truth). Every query is localized with the library's
+``reloc.evaluate``, so the figures are ``reloc evaluate``'s. Results: a table on stdout,
+JSON at ``--out``.
 """
 
 from __future__ import annotations
@@ -41,11 +52,56 @@ from benchmarks.common import RESULTS_DIR, print_table, shared_data_dir, write_j
 
 FR1 = "rgbd_dataset_freiburg1_xyz"
 FR3 = "rgbd_dataset_freiburg3_teddy"
-OTHER = {FR1: FR3, FR3: FR1}
-SPARSE_STRIDE = {FR1: 20, FR3: 10}
+KITCHEN = "7scenes_redkitchen"
+OTHER = {FR1: FR3, FR3: FR1, KITCHEN: FR3}
+SPARSE_STRIDES = (10, 20, 30)
 HOLDOUT_EVERY = 5
-PROTOCOLS = ("revisit", "sparse", "interleaved")
+KITCHEN_MAPPED = 125  # revisit on 7-Scenes: the first 125 of the 250 shared frames
+PROTOCOLS = ("revisit", "sparse", "wide", "interleaved")
 MODES = ("index", "exact")
+DEV = (FR1,)  # the development split: the recordings defaults were chosen on
+
+
+def recording_dir(data: Path, name: str) -> Path:
+    if name == KITCHEN:
+        return data / "7scenes" / "redkitchen" / "seq-01"
+    return data / "tum" / name
+
+
+def keyframe_folder(data: Path, name: str, workdir: Path) -> Path:
+    """A TUM folder (symbolic links to the recording's images) of the recording's
+    keyframes: fr3_teddy a frame each >= 15 degrees (ground truth) from the last keyframe,
+    fr1_xyz a frame each >= 1 s after it."""
+    from reloc.core.geometry import quat_angle_deg
+    from reloc.io.tum import read_file_list
+
+    src = data / "tum" / name
+    out = workdir / f"keyframes-{name}"
+    stamps, rows = read_file_list(src / "rgb.txt")
+    gt = np.loadtxt(src / "groundtruth.txt", comments="#", ndmin=2)
+    keep: list[int] = []
+    for i, t in enumerate(stamps):
+        if not keep:
+            keep.append(i)
+            continue
+        j = keep[-1]
+        if name == FR3:
+            a = gt[min(np.searchsorted(gt[:, 0], t), len(gt) - 1), 4:8]
+            b = gt[min(np.searchsorted(gt[:, 0], stamps[j]), len(gt) - 1), 4:8]
+            if quat_angle_deg(a, b) >= 15.0:
+                keep.append(i)
+        elif t - stamps[j] >= 1.0:
+            keep.append(i)
+    out.mkdir(parents=True, exist_ok=True)
+    text = "".join(f"{stamps[i]:.6f} {rows[i]}\n" for i in keep)
+    if not (out / "rgb.txt").is_file() or (out / "rgb.txt").read_text() != text:
+        (out / "rgb.txt").write_text(text)
+    for f in ("depth.txt", "groundtruth.txt"):
+        (out / f).write_text((src / f).read_text())
+    for d in ("rgb", "depth"):
+        if not (out / d).exists():
+            (out / d).symlink_to(src / d, target_is_directory=True)
+    return out
 
 
 def _duration_s(seq_dir: Path) -> float:
@@ -55,25 +111,43 @@ def _duration_s(seq_dir: Path) -> float:
     return float(stamps[-1] - stamps[0])
 
 
-def map_specs(data: Path, protocols: list[str]) -> list[dict[str, Any]]:
-    """One entry per map: protocol, recording, build_map keyword arguments."""
+def map_specs(data: Path, protocols: list[str], workdir: Path) -> list[dict[str, Any]]:
+    """One entry per map: protocol, recording, its folder, build_map keyword arguments."""
     specs = []
+
+    def add(protocol: str, name: str, folder: Path, build: dict[str, Any], cli: str,
+            phase: int = 0, negatives: bool = True) -> None:
+        specs.append({"protocol": protocol, "sequence": name, "phase": phase,
+                      "folder": folder, "build": build, "cli": cli,
+                      "split": "dev" if name in DEV else "test", "negatives": negatives})
+
     for name in (FR1, FR3):
-        seq = data / "tum" / name
+        seq = recording_dir(data, name)
         if "revisit" in protocols:
             half = round(_duration_s(seq) / 2, 3)
-            specs.append({"protocol": "revisit", "sequence": name, "phase": 0,
-                          "build": {"range_s": (None, half)},
-                          "cli": f"--range :{half}"})
+            add("revisit", name, seq, {"range_s": (None, half)}, f"--range :{half}")
         if "sparse" in protocols:
-            n = SPARSE_STRIDE[name]
-            specs.append({"protocol": "sparse", "sequence": name, "phase": 0,
-                          "build": {"stride": n}, "cli": f"--stride {n}"})
+            for n in SPARSE_STRIDES:
+                add(f"sparse{n}", name, seq, {"stride": n}, f"--stride {n}",
+                    negatives=n == SPARSE_STRIDES[0])
+        if "wide" in protocols:
+            add("wide", name, keyframe_folder(data, name, workdir),
+                {"holdout_every": 2, "holdout_offset": 1},
+                "--holdout-every 2 --holdout-offset 1 (on the keyframes)", negatives=False)
         if "interleaved" in protocols:
             for k in range(HOLDOUT_EVERY):
-                specs.append({"protocol": "interleaved", "sequence": name, "phase": k,
-                              "build": {"holdout_every": HOLDOUT_EVERY, "holdout_offset": k},
-                              "cli": f"--holdout-every {HOLDOUT_EVERY} --holdout-offset {k}"})
+                add("interleaved", name, seq,
+                    {"holdout_every": HOLDOUT_EVERY, "holdout_offset": k},
+                    f"--holdout-every {HOLDOUT_EVERY} --holdout-offset {k}", phase=k,
+                    negatives=k == 0)
+    kitchen = recording_dir(data, KITCHEN)
+    if "revisit" in protocols and kitchen.is_dir():
+        from reloc.io.layouts import open_recording
+
+        frames = open_recording(kitchen).frames
+        end = round((frames[KITCHEN_MAPPED - 1].timestamp_s + frames[KITCHEN_MAPPED].timestamp_s)
+                    / 2 - frames[0].timestamp_s, 3)
+        add("revisit", KITCHEN, kitchen, {"range_s": (None, end)}, f"--range :{end}")
     return specs
 
 
@@ -82,17 +156,19 @@ def ensure_map(spec: dict[str, Any], data: Path, workdir: Path, orb) -> Path:
     from reloc.build.builder import build_map
     from reloc.mapfile.mapdb import FORMAT_VERSION
 
-    key = json.dumps({"seq": spec["sequence"], "build": spec["build"], "orb": orb.to_dict(),
+    key = json.dumps({"seq": spec["sequence"], "folder": str(spec["folder"]),
+                      "build": spec["build"], "orb": orb.to_dict(),
                       "format": FORMAT_VERSION}, sort_keys=True, default=str)
     tag = hashlib.sha1(key.encode()).hexdigest()[:10]
     path = workdir / f"{spec['protocol']}-{spec['sequence']}-{spec['phase']}-{tag}.h5"
     if not path.is_file():
-        build_map(data / "tum" / spec["sequence"], path, orb=orb, jobs=2, **spec["build"])
+        build_map(spec["folder"], path, orb=orb, jobs=2, **spec["build"])
     return path
 
 
 def _row(summary: dict[str, Any], protocol: str, sequence: str, mode: str) -> dict[str, Any]:
     s = summary
+    cal = s.get("calibration") or {}
     te, re_ = s["trans_err_m"], s["rot_err_deg"]
     ov = s.get("overlap") or {}
 
@@ -101,12 +177,14 @@ def _row(summary: dict[str, Any], protocol: str, sequence: str, mode: str) -> di
 
     return {
         "protocol": protocol, "sequence": sequence.replace("rgbd_dataset_", ""), "mode": mode,
+        "split": "dev" if sequence in DEV else "test",
         "queries": s["n_queries"], "localized": s["n_localized"],
         **{f"within_{k}": s["within"][k] for k in s["within"]},
         "median_cm": cm(te["median"]), "p90_cm": cm(te["p90"]), "max_cm": cm(te["max"]),
         "median_deg": re_["median"], "p90_deg": re_["p90"], "max_deg": re_["max"],
         "false_accepts": s["n_false_accepts_queries"],
         "worse_5cm_5deg": s.get("n_accepted_worse_5cm_5deg"),
+        "inside_95": cal.get("inside_95"),
         "recall_at_1": s["recall_at_1"], "ceiling": ov.get("n_with_overlapping_view"),
         "latency_median_ms": s["latency_ms"]["median"], "latency_p95_ms": s["latency_ms"]["p95"],
         "negatives": (s["negatives"] or {}).get("n"),
@@ -166,12 +244,13 @@ def main(argv: list[str] | None = None) -> None:
     ratios: list[dict[str, Any]] = []
     per_query: dict[str, dict[str, list]] = {}
     t_start = time.perf_counter()
-    for spec in map_specs(args.data, protocols):
+    specs = map_specs(args.data, protocols, args.workdir)
+    for spec in specs:
         path = ensure_map(spec, args.data, args.workdir, orb)
-        seq_dir = args.data / "tum" / spec["sequence"]
+        seq_dir = spec["folder"]
         neg = None
-        if not args.no_negatives and spec["phase"] == 0:
-            neg = args.data / "tum" / OTHER[spec["sequence"]]
+        if not args.no_negatives and spec["negatives"]:
+            neg = recording_dir(args.data, OTHER[spec["sequence"]])
         for mode in modes:
             config = LocalizeConfig(**{**overrides, "retrieval": mode})
             loc = load_localizer(path, config)
@@ -189,10 +268,11 @@ def main(argv: list[str] | None = None) -> None:
                   flush=True)
     for key, acc in per_query.items():
         protocol, sequence, mode = key.split("/")
-        summary = summarize_records(acc["queries"], acc["negatives"])
+        summary = summarize_records(acc["queries"], acc["negatives"],
+                                    groundtruth_std_m=LocalizeConfig(**overrides).map_pose_std_m)
         rows.append(_row(summary, protocol, sequence, mode))
-    for protocol in protocols:
-        for name in (FR1, FR3):
+    for protocol in sorted({s["protocol"] for s in specs}):
+        for name in (FR1, FR3, KITCHEN):
             ix = per_query.get(f"{protocol}/{name}/index")
             ex = per_query.get(f"{protocol}/{name}/exact")
             if not ix or not ex:
@@ -204,9 +284,10 @@ def main(argv: list[str] | None = None) -> None:
                 ratios.append({"protocol": protocol, "sequence": name.replace("rgbd_dataset_", ""),
                                "quantity": "median translation error, index / exact",
                                "ratio": r, "ci95_low": lo, "ci95_high": hi})
-    cols = ["protocol", "sequence", "mode", "queries", "localized", "within_1cm_1deg",
+    cols = ["protocol", "sequence", "split", "mode", "queries", "localized", "within_1cm_1deg",
             "within_2cm_2deg", "within_5cm_5deg", "within_10cm_10deg", "median_cm", "p90_cm",
-            "max_cm", "median_deg", "false_accepts", "worse_5cm_5deg", "recall_at_1", "ceiling",
+            "max_cm", "median_deg", "false_accepts", "worse_5cm_5deg", "inside_95",
+            "recall_at_1", "ceiling",
             "latency_median_ms", "latency_p95_ms", "negatives", "negatives_accepted"]
     print()
     print_table(rows, cols)
@@ -217,8 +298,9 @@ def main(argv: list[str] | None = None) -> None:
     write_json(args.out, {
         "benchmark": "protocols", "protocols": protocols, "modes": modes,
         "config": dataclasses.asdict(LocalizeConfig(**overrides)), "orb_config": orb.to_dict(),
-        "maps": [{k: v for k, v in s.items() if k != "build"} for s in
-                 map_specs(args.data, protocols)],
+        "maps": [{k: str(v) if k == "folder" else v for k, v in s.items() if k != "build"}
+                 for s in specs],
+        "dev_split": [d.replace("rgbd_dataset_", "") for d in DEV],
         "rows": rows, "ratios": ratios, "seconds": time.perf_counter() - t_start})
     print(f"wrote {args.out}")
 

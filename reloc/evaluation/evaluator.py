@@ -77,6 +77,9 @@ SOURCE_HELDOUT = "heldout"  # queries = the map's held-out frames
 SOURCE_SEQUENCE = "sequence"  # queries = the frames of another folder of the recording
 
 _NAN7 = np.full(7, np.nan)
+# the ground truth's own error (m, each axis) when a covariance is scored against it: that
+# of the ground truth that posed the map (``LocalizeConfig.map_pose_std_m``)
+DEFAULT_GROUNDTRUTH_STD_M = LocalizeConfig.map_pose_std_m
 
 
 @dataclass
@@ -103,6 +106,9 @@ class QueryRecord:
     overlap_best_view: float = math.nan
     overlap_max: float = math.nan
     overlap_max_frame: int | None = None
+    # the position error's squared Mahalanobis norm under its covariance (with the ground
+    # truth's own error, ``metrics.normalized_position_errors``); NaN when not localized
+    position_nees: float = math.nan
 
     @property
     def localized(self) -> bool:
@@ -158,6 +164,8 @@ class QueryRecord:
             "n_verified": r.n_verified,
             "n_local_frames": r.n_local_frames,
             "reproj_rmse_px": r.reproj_rmse_px,
+            "position_std_m": r.position_std_m,
+            "rotation_std_deg": r.rotation_std_deg,
         }
         for prefix, pose in (("est", est), ("gt", gt)):
             for name, v in zip(("tx", "ty", "tz", "qx", "qy", "qz", "qw"), pose, strict=True):
@@ -165,6 +173,7 @@ class QueryRecord:
         row.update({
             "trans_err_m": self.trans_err_m,
             "rot_err_deg": self.rot_err_deg,
+            "position_nees": self.position_nees,
             "false_accept": int(self.false_accept),
             "recall_hit": int(self.recall_hit),
             "nearest_view_m": self.nearest_view_m,
@@ -447,10 +456,13 @@ def _run_negative(localizer: Localizer | MapSet, path: Path, folder: Path) -> Qu
 
 
 def summarize_records(queries: list[QueryRecord],
-                      negatives: list[QueryRecord] | None = None) -> dict[str, Any]:
+                      negatives: list[QueryRecord] | None = None, *,
+                      groundtruth_std_m: float = DEFAULT_GROUNDTRUTH_STD_M) -> dict[str, Any]:
     """The metric part of ``summary.json`` (``reloc.evaluation.metrics.summarize_queries``) from
-    evaluated queries (and negatives, or None); sets each query's errors, recall hit and
-    false accept. Records of several evaluations can be pooled."""
+    evaluated queries (and negatives, or None); sets each query's errors, recall hit,
+    false accept and normalised position error. Records of several evaluations can be
+    pooled. groundtruth_std_m: the ground truth's own error (m, each axis) in the
+    covariance calibration (``summary["calibration"]``)."""
     est = np.array([q.est_t_world_cam for q in queries]).reshape(-1, 7)
     gt = np.array([q.gt_t_world_cam for q in queries]).reshape(-1, 7)
     trans, rot = pose_errors(est, gt)
@@ -458,14 +470,19 @@ def summarize_records(queries: list[QueryRecord],
     hits = metrics.overlap_hits(best_overlap)
     localized = np.array([q.localized for q in queries], dtype=bool)
     fa = metrics.false_accept_mask(localized, trans, rot)
+    cov = np.array([np.full((3, 3), np.nan) if not q.localized or q.result.pose_cov is None
+                    else np.asarray(q.result.pose_cov, np.float64)[:3, :3]
+                    for q in queries]).reshape(-1, 3, 3)
+    nees = metrics.normalized_position_errors(est[:, :3] - gt[:, :3], cov, groundtruth_std_m)
     for i, q in enumerate(queries):
         q.trans_err_m, q.rot_err_deg = float(trans[i]), float(rot[i])
         q.recall_hit, q.false_accept = bool(hits[i]), bool(fa[i])
+        q.position_nees = float(nees[i])
 
     def column(key: str) -> np.ndarray:
         return metrics.as_float([q.gt_value(key) for q in queries])
 
-    return metrics.summarize_queries(
+    summary = metrics.summarize_queries(
         localized=localized, trans_err_m=trans, rot_err_deg=rot, recall_hit=hits,
         timings_ms=[q.result.timings_ms for q in queries],
         max_overlap=metrics.as_float([q.overlap_max for q in queries]),
@@ -478,6 +495,8 @@ def summarize_records(queries: list[QueryRecord],
         negatives_localized=(None if negatives is None
                              else np.array([n.localized for n in negatives], dtype=bool)),
     )
+    summary["calibration"] = metrics.calibration_stats(nees, groundtruth_std_m)
+    return summary
 
 
 def evaluate(
@@ -573,7 +592,8 @@ def evaluate(
     queries = records[:len(frames)]
     negatives = records[len(frames):]
 
-    summary = summarize_records(queries, None if neg_paths is None else negatives)
+    summary = summarize_records(queries, None if neg_paths is None else negatives,
+                                groundtruth_std_m=localizer.config.map_pose_std_m)
     summary.update({
         "reloc_version": __version__,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -184,6 +184,37 @@ def distance_errors(distance_m: np.ndarray, reference_m: np.ndarray) -> np.ndarr
 # -------------------------------------------------------------------------- summary
 
 
+CHI2_3DOF_95 = 7.815  # 95 % quantile of chi-square with 3 degrees of freedom
+
+
+def normalized_position_errors(err_m: np.ndarray, cov_m2: np.ndarray,
+                               groundtruth_std_m: float) -> np.ndarray:
+    """(N,) squared Mahalanobis norms e^T (C + s^2 I)^-1 e of position errors e (N, 3)
+    under their covariances C (N, 3, 3) plus the ground truth's own error s (m, each
+    axis); NaN where an error or a covariance is missing. For a calibrated covariance they
+    follow chi-square with 3 degrees of freedom (95 % at most 7.815)."""
+    e = np.asarray(err_m, np.float64).reshape(-1, 3)
+    C = np.asarray(cov_m2, np.float64).reshape(-1, 3, 3) + np.eye(3) * groundtruth_std_m ** 2
+    out = np.full(len(e), np.nan)
+    ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
+    if ok.any():
+        out[ok] = np.einsum("ni,ni->n", e[ok], np.linalg.solve(C[ok], e[ok][:, :, None])[:, :, 0])
+    return out
+
+
+def calibration_stats(nees: np.ndarray, groundtruth_std_m: float) -> dict[str, Any]:
+    """``summary.json``'s ``calibration``: of the localized queries with a covariance, the
+    fraction whose position error lies inside the 95 % ellipsoid (``nees`` <= 7.815),
+    the median normalised error (2.37 when calibrated) and the ground truth's error
+    assumed."""
+    v = as_float(nees)
+    v = v[np.isfinite(v)]
+    return {"n": int(len(v)),
+            "inside_95": fraction(int((v <= CHI2_3DOF_95).sum()), len(v)),
+            "nees_median": float(np.median(v)) if len(v) else None,
+            "groundtruth_std_m": groundtruth_std_m}
+
+
 def summarize_queries(
     *,
     localized: np.ndarray,

@@ -15,6 +15,7 @@ Files
                               error lines, on the two axes of largest spread
 ``relative_rotation.png``     homography / essential rotation errors against theta
 ``latency.png``               histogram of the per-query time and the stage medians
+``calibration.png``           cumulative normalised position error against chi-square (3 dof)
 ``report.md``                 tables and the pictures
 ``.reloc-report``             marker: this folder is a reloc report (may be replaced)
 
@@ -42,11 +43,12 @@ from reloc._version import __version__
 from reloc.core.errors import EvaluationError
 from reloc.core.fsutil import swap_into_place
 from reloc.evaluation.evaluator import EvaluationResult, QueryRecord
-from reloc.evaluation.metrics import STAGES, WITHIN_THRESHOLDS, as_float
+from reloc.evaluation.metrics import CHI2_3DOF_95, STAGES, WITHIN_THRESHOLDS, as_float
 from reloc.io.tum import write_trajectory
 
 MARKER = ".reloc-report"
-PLOTS = ("error_cdf.png", "top_view.png", "relative_rotation.png", "latency.png")
+PLOTS = ("error_cdf.png", "top_view.png", "relative_rotation.png", "latency.png",
+         "calibration.png")
 
 
 # ----------------------------------------------------------------------- helpers
@@ -112,6 +114,7 @@ def write_jsonl(path: Path, records: list[QueryRecord]) -> None:
                 "rot_err_deg": r.rot_err_deg,
                 "recall_hit": r.recall_hit,
                 "false_accept": r.false_accept,
+                "position_nees": r.position_nees,
                 "distance_n": r.distance_n,
                 "distance_est_m": r.distance_est_m,
                 "distance_ref_m": r.distance_ref_m,
@@ -272,6 +275,31 @@ def plot_latency(result: EvaluationResult, path: Path) -> None:
     fig.savefig(path)
 
 
+def plot_calibration(result: EvaluationResult, path: Path) -> None:
+    """Cumulative fraction of the localized queries' normalised position errors
+    (``QueryRecord.position_nees``) beside chi-square with 3 degrees of freedom, the
+    distribution of a calibrated covariance."""
+    fig = _figure(6, 4)
+    ax = fig.subplots()
+    v = np.sort(as_float([q.position_nees for q in result.queries]))
+    v = v[np.isfinite(v)]
+    x = np.linspace(0.0, max(20.0, float(v.max()) if len(v) else 20.0), 400)
+    # chi-square CDF with 3 dof: erf(sqrt(x/2)) - sqrt(2x/pi) exp(-x/2)
+    cdf = (np.array([math.erf(math.sqrt(a / 2)) for a in x])
+           - np.sqrt(2 * x / np.pi) * np.exp(-x / 2))
+    ax.plot(x, cdf, color="k", lw=1, label="chi-square, 3 dof (calibrated)")
+    if len(v):
+        ax.step(v, np.arange(1, len(v) + 1) / len(v), where="post", color="tab:blue",
+                label=f"queries ({len(v)})")
+    ax.axvline(CHI2_3DOF_95, color="tab:red", ls="--", lw=1, label="95 % ellipsoid")
+    ax.set_xlim(0, 20)
+    ax.set_xlabel("normalised squared position error")
+    ax.set_ylabel("fraction of localized queries")
+    ax.set_title("covariance calibration")
+    ax.legend(fontsize=8)
+    fig.savefig(path)
+
+
 # ------------------------------------------------------------------------- report.md
 
 
@@ -353,6 +381,20 @@ def report_markdown(result: EvaluationResult, plots: bool = True) -> str:
     ]
     if plots:
         lines += ["![error CDF](error_cdf.png)", "", "![top view](top_view.png)", ""]
+    cal = s.get("calibration") or {}
+    if cal.get("n"):
+        lines += [
+            "## Covariance calibration",
+            "",
+            f"{_pct(cal['inside_95'])} of {cal['n']} localized queries have their position "
+            "error inside the 95 % ellipsoid of their covariance (93-97 % when calibrated); "
+            f"median normalised error {_f(cal['nees_median'])} (2.37 when calibrated). "
+            f"Measured against this folder's ground truth, its own error taken as "
+            f"{_f(cal['groundtruth_std_m'], '.1f', 1000.0, ' mm')} per axis.",
+            "",
+        ]
+        if plots:
+            lines += ["![calibration](calibration.png)", ""]
     lines += [
         "## Relative rotation to the best view and distance to the scene",
         "",
@@ -457,6 +499,7 @@ def write_report(result: EvaluationResult, out_dir: str | Path, *, overwrite: bo
             plot_top_view(result, tmp / "top_view.png")
             plot_relative_rotation(result, tmp / "relative_rotation.png")
             plot_latency(result, tmp / "latency.png")
+            plot_calibration(result, tmp / "calibration.png")
         (tmp / "report.md").write_text(report_markdown(result, plots), encoding="utf-8")
         (tmp / "summary.json").write_text(summary_json(result), encoding="utf-8")
         swap_into_place(tmp, out_dir)
