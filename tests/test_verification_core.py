@@ -381,26 +381,31 @@ def test_local_frames_follow_the_direction_the_query_looks():
 
 STRONG = Camera(fx=500.0, fy=500.0, cx=319.5, cy=239.5, dist=(0.35, -0.9, 0.004, -0.003, 1.1),
                 name="strong distortion")
+FR1_DIST = Camera(fx=500.0, fy=500.0, cx=319.5, cy=239.5,
+                  dist=(0.2624, -0.9531, -0.0054, 0.0026, 1.1633), name="fr1's distortion")
 
 
-def test_query_keypoints_are_undistorted_with_the_query_camera():
-    """A query camera with strong distortion (corners moved by ~40 px); the map from an
-    ideal camera. The query keypoints are raw (distorted) pixels, so the pose is right
-    only if ``Localizer._features`` undistorts them: it must be within 2 mm and 0.1
-    degrees of the truth (raw pixels taken as undistorted put it ~10 cm and several
-    degrees off, or lose it)."""
+@pytest.mark.parametrize("camera,min_shift_px", [(FR1_DIST, 15.0), (STRONG, 40.0)],
+                         ids=["fr1", "strong"])
+def test_query_keypoints_are_undistorted_with_the_query_camera(camera, min_shift_px):
+    """A query camera with distortion (fr1's, which moves the points near the corners
+    by ~17 px, and a stronger one, ~46 px); the map from an ideal camera. The query
+    keypoints are raw (distorted) pixels, so the pose is right only if
+    ``Localizer._features`` undistorts them: it must be within 2 mm and 0.1 degrees of
+    the truth (raw pixels taken as undistorted put it 5-10 cm off; on the real fr1 map
+    they moved test_localize's median error from 4.9 to 20.2 mm, 0.2 mm over its limit)."""
     rng = np.random.default_rng(21)
     truth = pose(x=0.1, y=-0.05, yaw_deg=8.0)
     frames = [map_frame(rng, pose(x=dx, y=dy), points_seen(rng, 60, truth, margin_px=10,
-                                                           camera=STRONG))
+                                                           camera=camera))
               for dx, dy in ((0.12, -0.05), (0.05, 0.0), (0.15, -0.1))]
     data = make_map(frames)
-    q = QueryBuilder(STRONG)
+    q = QueryBuilder(camera)
     idx = [q.add_seen(f, truth, rng, noise_px=0.2) for f in frames]
     raw = q.features(distorted=True)
     shift = np.linalg.norm(raw.keypoints[:, :2] - raw.undist, axis=1)
-    assert shift.max() > 30.0  # the distortion matters
-    loc = localizer(data, camera=STRONG, min_inliers=30, stop_inliers=1000)
+    assert shift.max() > min_shift_px  # the distortion matters
+    loc = localizer(data, camera=camera, min_inliers=30, stop_inliers=1000)
     feats = loc._features(raw.keypoints, raw.descriptors)  # the extract stage minus ORB
     res = conclude(loc, feats, [candidate(data, 1, idx[1])])
     assert res.status == "localized", res.reason
