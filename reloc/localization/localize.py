@@ -241,8 +241,8 @@ class Localization:
                 "reproj_rmse_px": self.reproj_rmse_px,
                 "position_std_m": self.position_std_m,
                 "rotation_std_deg": self.rotation_std_deg,
-                "position_cov_m2": self.position_cov_m2,
-                "pose_cov": self.pose_cov,
+                "position_cov_m2": _finite_list(self.position_cov_m2),
+                "pose_cov": _finite_list(self.pose_cov),
                 "relative_rotation_deg": (None if self.pnp_relative_R is None else
                                           axis_angle(self.pnp_relative_R)[1]),
             }
@@ -276,6 +276,13 @@ class Localization:
     def to_json(self) -> str:
         """``to_dict`` as one line of JSON (``dumps_localization``)."""
         return dumps_localization(self.to_dict())
+
+
+def _finite_list(a: np.ndarray | None) -> list | None:
+    """An array as nested lists, None when it is missing or not finite."""
+    if a is None or not np.isfinite(a).all():
+        return None
+    return np.asarray(a, np.float64).tolist()
 
 
 def _json_value(o: Any) -> Any:
