@@ -104,9 +104,10 @@ def config_from_options(retrieval, **settings):
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
               help="Map file to write (HDF5) [default with --append-to: that map].")
 @click.option("--poses", "poses_files", multiple=True, type=click.Path(path_type=Path),
-              metavar="FILE", help="TUM trajectory (t tx ty tz qx qy qz qw, e.g. of a SLAM "
-              "run) to pose the frames instead of SEQUENCE_DIR/groundtruth.txt; once per "
-              "SEQUENCE_DIR, in order.")
+              metavar="FILE", help="Pose file posing the frames instead of the folder's own "
+              "poses: a TUM trajectory (t tx ty tz qx qy qz qw, e.g. of a SLAM run) or a "
+              "names list (name qw qx qy qz tx ty tz [f], world to camera, e.g. the 7-Scenes "
+              "SfM pseudo ground truth); once per SEQUENCE_DIR, in order.")
 @click.option("--append-to", type=click.Path(path_type=Path), default=None, metavar="MAP.h5",
               help="Add the recordings to this map (its frames are kept, not re-extracted; "
               "same ORB settings).")
@@ -251,7 +252,8 @@ def _print_build_report(report) -> None:
 _SKIP_WORDS = {"invalid_pose": "with a pose of -inf/NaN",
                "no_pose_file": "without a pose file",
                "no_pose_outside_trajectory": "without a pose: outside the trajectory",
-               "no_pose_trajectory_gap": "without a pose: in a gap between its samples"}
+               "no_pose_trajectory_gap": "without a pose: in a gap between its samples",
+               "no_pose_not_in_file": "without a pose: not in the pose file"}
 
 
 def _poses_text(poses: dict) -> str:

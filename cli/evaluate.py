@@ -31,11 +31,16 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
     """The terminal summary of an evaluation."""
     s = summary
     n = s["n_queries"]
-    src = "held-out frames of the map" if s["queries"]["source"] == "heldout" else \
-        "frames of the folder not in the map"
+    src = {"heldout": "held-out frames of the map",
+           "unmapped": "frames of the map's folder it did not map"}.get(
+        s["queries"]["source"], "frames of the folder not in the map")
+    g = s.get("groundtruth") or {}
     te, re_ = s["trans_err_m"], s["rot_err_deg"]
     rows = [
         ("queries", f"{n} ({src})"),
+        ("ground truth", f"{g.get('path')} ({g.get('format')}; "
+                         + ("--groundtruth" if g.get("source") == "file" else "the folder's own")
+                         + ")"),
         ("localized", f"{s['n_localized']} ({_num(s['localized_rate'], '.1f', 100, ' %')})"),
         ("no match", str(s["n_no_match"])),
         ("false accepts", str(s["n_false_accepts"])),
@@ -78,6 +83,11 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @click.option("--negatives", "negatives_dir", type=click.Path(path_type=Path), default=None,
               help="Folder of images of other scenes (or a TUM sequence): each one "
                    "localized is a false accept.")
+@click.option("--groundtruth", "groundtruth_file", type=click.Path(path_type=Path),
+              default=None, metavar="FILE",
+              help="Score against this pose file instead of the folder's own ground truth: a "
+              "TUM trajectory or a names list (name qw qx qy qz tx ty tz [f], world to camera, "
+              "e.g. the 7-Scenes SfM pseudo ground truth), frames matched by name stem.")
 @query_camera_option
 @click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
               default=None, help="Association tolerance in seconds [default: the map's].")
@@ -90,8 +100,8 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
               help="Parallel queries (threads); the results are the same.")
 @query_scheduler_option
 @verbosity_options
-def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, camera, max_dt,
-                 as_json, no_plots, overwrite, jobs, scheduler, **kwargs):
+def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, groundtruth_file,
+                 camera, max_dt, as_json, no_plots, overwrite, jobs, scheduler, **kwargs):
     """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
     frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
     from reloc.core.camera import resolve_camera
@@ -109,7 +119,8 @@ def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, ca
         wrap = stack.enter_context(progress_bar(not _quiet(), desc="evaluate"))
         result = evaluate(sequence_dir, map_path, config=config, every=every, limit=limit,
                           negatives_dir=negatives_dir, progress=wrap, max_dt_s=max_dt,
-                          camera=cam, jobs=jobs, client=client)
+                          camera=cam, jobs=jobs, client=client,
+                          groundtruth=groundtruth_file)
     write_report(result, output, overwrite=overwrite, plots=not no_plots)
     if as_json:
         click.echo(summary_json(result), nl=False)

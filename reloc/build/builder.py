@@ -336,7 +336,8 @@ def _split(seq: Sequence, selection: FrameSelection) -> tuple[list[Frame], list[
         if not take or fr.split == "test":
             heldout.append(fr)
         elif fr.t_world_cam is None:
-            key = f"no_pose_{reason}" if from_file else seq.no_pose_reason.get(fr.index, reason)
+            key = seq.no_pose_reason.get(fr.index) or (f"no_pose_{reason}" if from_file
+                                                       else reason)
             skipped[key] = skipped.get(key, 0) + 1
         elif fr.depth is None:
             skipped["no_depth"] += 1
@@ -454,8 +455,9 @@ def build_map(
     the frames left out are held out as well (``FrameSelection``; each applies to
     every recording). index: retrieval index stored in the map (a kind of
     ``reloc.retrieval.index.INDEX_KINDS``, "none", or None for ``reloc.retrieval.index.DEFAULT_INDEX``).
-    poses: a TUM trajectory file per recording (a list aligned with the folders, None
-    for ``groundtruth.txt``; a single path for a single folder) to pose its frames.
+    poses: a pose file per recording (a list aligned with the folders, None for the
+    layout's own poses; a single path for a single folder) to pose its frames: a TUM
+    trajectory or a names list (``reloc.io.posefiles``), any layout.
     camera: the camera of every recording (default: each folder's own).
     append_to: an existing map the recordings are added to (its frames are kept as
     they are, the index is rebuilt over all); ``output`` None writes it in place.
@@ -518,11 +520,12 @@ def build_map(
                                   heldout, skipped))
             if seq.poses_source.get("kind") == "file":
                 logger.info("%s: posed from %s; %d frames without a pose skipped (%d outside "
-                            "the trajectory, %d in gaps between its samples)", seq.root,
-                            pose_file, skipped["no_pose_outside_trajectory"]
-                            + skipped["no_pose_trajectory_gap"],
+                            "the trajectory, %d in gaps between its samples, %d not in the "
+                            "file)", seq.root, pose_file,
+                            sum(v for k, v in skipped.items() if k.startswith("no_pose_")),
                             skipped["no_pose_outside_trajectory"],
-                            skipped["no_pose_trajectory_gap"])
+                            skipped["no_pose_trajectory_gap"],
+                            skipped.get("no_pose_not_in_file", 0))
         n_mapped = sum(len(r.mapped) for r in recs)
         if n_mapped < 2 and pool is not None:  # not worth a worker
             _stop_pool(pool)

@@ -6,13 +6,18 @@ The frames of ``sequence_dir`` that have ground truth and are not in the map:
 
 * if the map was built from this recording (same resolved folder, or same
   sequence name and every mapped frame's timestamp and file found in the
-  folder), the held-out frames the map records (``MapData.heldout``) that have a
-  ground-truth pose;
+  folder), the held-out frames the map records (``MapData.heldout``) and the
+  frames its build skipped for want of a pose although they have depth (a map
+  posed by keyframes only: ``build-map --poses``), those that have a ground-truth
+  pose (source ``heldout``, or ``unmapped`` when skipped frames are among them);
 * otherwise every frame of the folder with ground truth whose timestamp is not
   one of the map's frames (e.g. map the first half of a recording, evaluate on a
   folder holding the second half).
 
-Then ``every`` keeps every N-th of them and ``limit`` the first N. Each query
+The ground truth is the folder layout's (``groundtruth.txt``, per-frame pose files), or
+a pose file (``groundtruth``: a TUM trajectory or a names list, ``reloc.io.posefiles``);
+``summary["groundtruth"]`` says which. Then ``every`` keeps every N-th of them and
+``limit`` the first N. Each query
 is read as ``reloc query`` reads it and localized by the same
 ``Localizer.localize``, *without* its depth image, so the distance to the scene
 (``Localization.distance_m``) is the estimate from the map points seen from the
@@ -75,6 +80,7 @@ logger = logging.getLogger(__name__)
 
 SOURCE_HELDOUT = "heldout"  # queries = the map's held-out frames
 SOURCE_SEQUENCE = "sequence"  # queries = the frames of another folder of the recording
+SOURCE_UNMAPPED = "unmapped"  # queries = held-out frames and frames the build had no pose for
 
 _NAN7 = np.full(7, np.nan)
 
@@ -240,14 +246,27 @@ def same_recording(seq: Sequence, data: MapData) -> bool:
     return matching_recording(seq, data) is not None
 
 
+def _unposed_frames(seq: Sequence, data: MapData, recording: int) -> list[int]:
+    """Positions in ``seq.frames`` of the frames of the map's ``recording`` that its build
+    neither mapped nor held out although they have depth: it had no pose for them."""
+    rec = np.asarray(data.frames.recording) == recording
+    held = np.asarray(data.heldout.recording) == recording
+    known = {_stamp_key(t) for t in data.frames.timestamp_s[rec]} | \
+        {_stamp_key(t) for t in data.heldout.timestamp_s[held]}
+    return [i for i, f in enumerate(seq.frames)
+            if f.depth is not None and _stamp_key(f.timestamp_s) not in known]
+
+
 def select_queries(seq: Sequence, data: MapData) -> tuple[list[Frame], str, dict[str, int]]:
-    """The query frames (with ground truth, not in the map), the source, and counts of
-    frames left out (``no_groundtruth``, ``in_map``)."""
+    """The query frames (with ground truth, not in the map), the source (module docstring),
+    and counts: of frames left out (``no_groundtruth``, ``in_map``) and of the queries the
+    map's build had no pose for (``unposed``)."""
     recording = matching_recording(seq, data)
     if recording is not None:
         held = data.heldout
         mine = np.flatnonzero(np.asarray(held.recording) == recording)
-        if len(mine) == 0:
+        unposed = _unposed_frames(seq, data, recording)
+        if len(mine) == 0 and not unposed:
             raise EvaluationError(
                 "the map was built from this sequence without held-out frames, so it has "
                 "no queries", where=seq.root,
@@ -267,7 +286,14 @@ def select_queries(seq: Sequence, data: MapData) -> tuple[list[Frame], str, dict
                 no_gt += 1
                 continue
             frames.append(fr)
-        return frames, SOURCE_HELDOUT, {"no_groundtruth": no_gt, "in_map": 0}
+        n_unposed = 0
+        for i in unposed:  # without ground truth too they were never candidates
+            if seq.frames[i].t_world_cam is not None:
+                frames.append(seq.frames[i])
+                n_unposed += 1
+        frames.sort(key=lambda f: f.index)
+        return frames, SOURCE_UNMAPPED if n_unposed else SOURCE_HELDOUT, {
+            "no_groundtruth": no_gt, "in_map": 0, "unposed": n_unposed}
     mapped = {_stamp_key(t) for t in data.frames.timestamp_s}
     frames = []
     no_gt = in_map = 0
@@ -280,7 +306,21 @@ def select_queries(seq: Sequence, data: MapData) -> tuple[list[Frame], str, dict
             frames.append(fr)
     if in_map:
         logger.warning("%d frames of %s are in the map and are not queried", in_map, seq.root)
-    return frames, SOURCE_SEQUENCE, {"no_groundtruth": no_gt, "in_map": in_map}
+    return frames, SOURCE_SEQUENCE, {"no_groundtruth": no_gt, "in_map": in_map, "unposed": 0}
+
+
+def groundtruth_info(seq: Sequence, groundtruth: str | Path | None) -> dict[str, Any]:
+    """What the queries are scored against (``summary["groundtruth"]``): source ``file``
+    (``evaluate(groundtruth=...)``) or ``layout`` (the folder's own), with the path, the format
+    (``tum``, ``names`` or ``pose_4x4``: a 4x4 pose file per frame) and the frames it poses."""
+    src = seq.poses_source
+    info: dict[str, Any] = {
+        "source": "layout" if groundtruth is None else "file", "layout": seq.layout,
+        "path": src.get("path"), "format": src.get("format"),
+        "n_frames_posed": sum(f.t_world_cam is not None for f in seq.frames)}
+    if src.get("sha256"):
+        info["sha256"] = src["sha256"]
+    return info
 
 
 def negative_images(folder: str | Path) -> list[Path]:
@@ -493,6 +533,7 @@ def evaluate(
     camera: Camera | None = None,
     jobs: int = 1,
     client: Any = None,
+    groundtruth: str | Path | None = None,
 ) -> EvaluationResult:
     """Localize the query frames of ``sequence_dir`` (and the negatives) and measure.
 
@@ -509,7 +550,10 @@ def evaluate(
     in the same order). A folder of another layout (``reloc.io.layouts``) that is not one of
     the map's recordings is queried with the camera its layout implies. client: a
     ``distributed.Client`` whose workers query the map's shards (with a map path;
-    ``reloc.distributed.cluster``). Raises EvaluationError (or another RelocError) for bad input.
+    ``reloc.distributed.cluster``). groundtruth: a pose file (TUM trajectory or names list,
+    ``reloc.io.posefiles``) the queries are scored against instead of the folder layout's
+    ground truth; it also decides which frames have ground truth (``summary["groundtruth"]``
+    records it). Raises EvaluationError (or another RelocError) for bad input.
     """
     t_start = time.perf_counter()
     if every < 1:
@@ -536,13 +580,16 @@ def evaluate(
             raise ValueError("config differs from the given Localizer's config")
         if camera is not None:
             raise ValueError("pass camera to the Localizer, not to evaluate")
-        seq = open_recording(sequence_dir, max_dt_s=max_dt_s or localizer.data.max_dt_s)
+        seq = open_recording(sequence_dir, max_dt_s=max_dt_s or localizer.data.max_dt_s,
+                             poses=groundtruth, nearest_fallback=False)
     else:
         # the folder first: a typo in it should not wait for the map to load
-        seq = open_recording(sequence_dir, max_dt_s=max_dt_s or DEFAULT_MAX_DT_S)
+        seq = open_recording(sequence_dir, max_dt_s=max_dt_s or DEFAULT_MAX_DT_S,
+                             poses=groundtruth, nearest_fallback=False)
         localizer = load_map(map_path_or_localizer, config, camera, client)
         if max_dt_s is None and localizer.data.max_dt_s != seq.max_dt_s:
-            seq = open_recording(sequence_dir, max_dt_s=localizer.data.max_dt_s)
+            seq = open_recording(sequence_dir, max_dt_s=localizer.data.max_dt_s,
+                                 poses=groundtruth, nearest_fallback=False)
         recording = matching_recording(seq, localizer.data)
         if camera is None and recording is not None:
             localizer.camera = localizer.data.recordings[recording].camera
@@ -550,6 +597,7 @@ def evaluate(
             localizer.camera = seq.camera
     data = localizer.data
     frames, source, left_out = select_queries(seq, data)
+    n_unposed = left_out.pop("unposed", 0)
     n_available = len(frames)
     frames = _subsample(frames, every, limit)
     if not frames:
@@ -580,8 +628,9 @@ def evaluate(
         "sequence": {"dir": str(seq.root.resolve()), "name": seq.name,
                      "n_frames": len(seq.frames), "max_dt_s": seq.max_dt_s},
         "queries": {"source": source, "n_available": n_available, "every": every,
-                    "limit": limit, "left_out": left_out,
+                    "limit": limit, "left_out": left_out, "n_unposed_in_map": n_unposed,
                     "with_depth": sum(bool(f.depth) for f in frames)},
+        "groundtruth": groundtruth_info(seq, groundtruth),
         "negatives_dir": None if neg_root is None else str(neg_root.resolve()),
         "map": localizer.info() if isinstance(localizer, MapSet) else map_info(data),
         "config": dataclasses.asdict(localizer.config),

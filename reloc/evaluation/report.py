@@ -295,8 +295,15 @@ def report_markdown(result: EvaluationResult, plots: bool = True) -> str:
     m = s["map"]
     q = s["queries"]
     n = s["n_queries"]
-    src = ("the map's held-out frames" if q["source"] == "heldout"
-           else "the frames of the folder with ground truth that are not in the map")
+    src = {"heldout": "the map's held-out frames",
+           "unmapped": "the frames of the map's folder with ground truth that it did not map "
+                       f"(held out, or {q.get('n_unposed_in_map', 0)} without a pose in its "
+                       "build)"}.get(
+        q["source"], "the frames of the folder with ground truth that are not in the map")
+    g = s.get("groundtruth") or {}
+    gt_text = (f"Scored against the ground truth `{g.get('path')}` ({g.get('format')} format; "
+               + ("given as `--groundtruth`" if g.get("source") == "file"
+                  else "the folder's own") + f", {g.get('n_frames_posed')} frames posed).")
     sub = []
     if q["every"] > 1:
         sub.append(f"every {q['every']}-th")
@@ -309,7 +316,8 @@ def report_markdown(result: EvaluationResult, plots: bool = True) -> str:
         f"map `{m['path']}` ({m['n_frames']} mapped frames of {m['sequence_name']}, "
         f"{m['n_heldout']} held out, index {m['index_kind'] or 'none'}). "
         f"Queries: {src} ({n} of {q['n_available']}"
-        + (f", {', '.join(sub)}" if sub else "") + "), localized without their depth image.",
+        + (f", {', '.join(sub)}" if sub else "") + "), localized without their depth image. "
+        + gt_text,
         "",
         "## Results",
         "",

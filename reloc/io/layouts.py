@@ -11,7 +11,10 @@
 
 Every layout gives a ``reloc.io.tum.Sequence``. Frames without timestamps are stamped at
 ``FRAME_RATE_HZ`` from their number (7-Scenes: plus ``SEQUENCE_SPAN_S`` per sequence
-number), the same whether a sequence is opened alone or in its scene.
+number), the same whether a sequence is opened alone or in its scene. A folder of any
+layout can be posed from a pose file instead of its own poses (``reloc.io.posefiles``: a TUM
+trajectory matched by time, or a names list such as the 7-Scenes SfM pseudo ground truth,
+matched by name).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from reloc.core.camera import PRESETS, Camera, DepthCamera
 from reloc.core.errors import FormatError, SequenceError
 from reloc.core.geometry import matrix_to_pose_tum, rigidity_problem
 from reloc.io.layout_kinds import LAYOUT_7SCENES, LAYOUT_SCANNET, LAYOUT_TUM, LAYOUTS
+from reloc.io.posefiles import FORMAT_TUM, detect_pose_format, pose_recording
 from reloc.io.tum import (
     DEFAULT_MAX_DT_S,
     Frame,
@@ -288,20 +292,34 @@ def _load_scannet(root: Path) -> tuple[list[Frame], dict[int, str], Camera]:
 
 
 def open_recording(root: str | Path, max_dt_s: float = DEFAULT_MAX_DT_S,
-                   check_files: bool = True, poses: str | Path | None = None) -> Sequence:
+                   check_files: bool = True, poses: str | Path | None = None,
+                   nearest_fallback: bool = True) -> Sequence:
     """Read a recording folder of any layout (``detect_layout``) as a ``Sequence``.
 
-    TUM folders go to ``reloc.io.tum.load_sequence`` (with ``max_dt_s``, ``check_files``
-    and ``poses``); the other layouts carry their own poses, so ``poses`` must be None.
+    TUM folders go to ``reloc.io.tum.load_sequence`` (with ``max_dt_s``, ``check_files``).
+    poses: a pose file (TUM trajectory or names list, ``reloc.io.posefiles``) posing the
+    frames instead of the layout's own poses (``groundtruth.txt``, per-frame pose files);
+    nearest_fallback: a frame between two distant TUM samples takes the nearest one within
+    ``max_dt_s`` (True for ``--poses``; False for a ground truth, as ``groundtruth.txt``).
     Raises ``SequenceError`` / ``FormatError`` naming the file (and line).
     """
     root = Path(root)
     layout = detect_layout(root)
+    fmt = None if poses is None else detect_pose_format(poses)
     if layout == LAYOUT_TUM:
-        return load_sequence(root, max_dt_s=max_dt_s, check_files=check_files, poses=poses)
-    if poses is not None:
-        raise SequenceError(f"--poses is for TUM folders; this {layout} folder has a pose "
-                            "file per frame", where=root)
+        if fmt != FORMAT_TUM:  # the layout's ground truth, or a names list posing the frames
+            seq = load_sequence(root, max_dt_s=max_dt_s, check_files=check_files,
+                                require_groundtruth=poses is None)
+            return seq if poses is None else pose_recording(seq, poses, nearest_fallback)
+        return load_sequence(root, max_dt_s=max_dt_s, check_files=check_files, poses=poses,
+                             nearest_fallback=nearest_fallback)
+    seq = _open_layout(root, layout, max_dt_s, require_poses=poses is None)
+    return seq if poses is None else pose_recording(seq, poses, nearest_fallback)
+
+
+def _open_layout(root: Path, layout: str, max_dt_s: float, require_poses: bool) -> Sequence:
+    """A 7-Scenes or ScanNet folder with its own poses (a frame without one is allowed
+    when ``require_poses`` is False: the caller poses the frames from a file)."""
     splits: dict[str, list[int]] = {}
     if layout == LAYOUT_SCANNET:
         frames, no_pose, camera = _load_scannet(root)
@@ -311,17 +329,18 @@ def open_recording(root: str | Path, max_dt_s: float = DEFAULT_MAX_DT_S,
         if not frames:
             raise SequenceError("no frame-NNNNNN.color.png in the sequences", where=root)
     posed = [f for f in frames if f.t_world_cam is not None]
-    if not posed:
+    if not posed and require_poses:
         raise SequenceError("no frame has a valid pose", where=root)
-    poses_tum = np.array([f.t_world_cam for f in posed])
+    poses_tum = np.array([f.t_world_cam for f in posed]).reshape(-1, 7)
     traj = Trajectory(np.array([f.timestamp_s for f in posed]), poses_tum[:, :3].copy(),
                       poses_tum[:, 3:].copy())
     dropped = {"no_depth": sum(f.depth is None for f in frames),
                NO_POSE_FILE: sum(v == NO_POSE_FILE for v in no_pose.values()),
                INVALID_POSE: sum(v == INVALID_POSE for v in no_pose.values())}
-    source = {"kind": "groundtruth", "layout": layout, "path": str(root.resolve()),
-              "n_samples": len(traj),
-              "span_s": [float(traj.timestamps_s[0]), float(traj.timestamps_s[-1])]}
+    source = {"kind": "groundtruth", "layout": layout, "format": "pose_4x4",
+              "path": str(root.resolve()), "n_samples": len(traj)}
+    if len(traj):
+        source["span_s"] = [float(traj.timestamps_s[0]), float(traj.timestamps_s[-1])]
     if splits:
         source["splits"] = {k: [f"sequence{n}" for n in v] for k, v in splits.items()}
     logger.info("%s: %s layout, %d colour frames, %d without depth, %d without a pose "

@@ -404,7 +404,8 @@ def _file_digest(path: Path) -> str:
 
 def load_sequence(
     root: str | Path, max_dt_s: float = DEFAULT_MAX_DT_S, check_files: bool = True,
-    poses: str | Path | None = None,
+    poses: str | Path | None = None, nearest_fallback: bool | None = None,
+    require_groundtruth: bool = True,
 ) -> Sequence:
     """Read and associate a TUM RGB-D sequence folder.
 
@@ -413,6 +414,10 @@ def load_sequence(
     so that indices match rgb.txt; ``Sequence.dropped`` counts them by reason.
     poses: a TUM trajectory file to pose the frames from instead of
     ``groundtruth.txt`` (which is then not needed); see the module docstring.
+    nearest_fallback: of ``interpolate_poses`` (default: with ``poses`` only).
+    require_groundtruth False: without ``poses`` and ``groundtruth.txt`` the frames have no
+    pose (``poses_source`` kind ``none``), for a caller that poses them itself
+    (``reloc.io.posefiles.pose_recording``).
     """
     root = Path(root)
     if not _exists(root):
@@ -426,7 +431,10 @@ def load_sequence(
     if empty:
         raise SequenceError("folder is empty", where=root,
                             hint="a TUM RGB-D sequence has rgb.txt, depth.txt and groundtruth.txt")
-    for required in ("rgb.txt", "depth.txt") + (("groundtruth.txt",) if poses is None else ()):
+    no_groundtruth = poses is None and not require_groundtruth \
+        and not _exists(root / "groundtruth.txt")
+    for required in ("rgb.txt", "depth.txt") + (("groundtruth.txt",) if poses is None
+                                                and not no_groundtruth else ()):
         if (root / required).is_dir():
             raise SequenceError("is a folder, expected a text file", where=root / required)
         if not _is_file(root / required):
@@ -438,7 +446,11 @@ def load_sequence(
         raise ValueError(f"max_dt must be a positive number of seconds, got {max_dt_s}")
     rgb_ts, rgb_names, rgb_lines = _read_file_list(root / "rgb.txt")
     depth_ts, depth_names, depth_lines = _read_file_list(root / "depth.txt")
-    if poses is None:
+    if no_groundtruth:
+        gt_path = root / "groundtruth.txt"
+        gt = Trajectory(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)))
+        source_kind = "none"
+    elif poses is None:
         gt_path = root / "groundtruth.txt"
         gt = read_trajectory(gt_path)
         source_kind = "groundtruth"
@@ -448,7 +460,7 @@ def load_sequence(
         source_kind = "file"
     if len(rgb_ts) == 0:
         raise SequenceError("rgb.txt lists no frames", where=root / "rgb.txt")
-    if len(gt) == 0:
+    if len(gt) == 0 and not no_groundtruth:
         raise SequenceError("groundtruth.txt has no poses", where=root / "groundtruth.txt")
     if check_files:
         for list_name, names, lines in (("rgb.txt", rgb_names, rgb_lines),
@@ -460,9 +472,11 @@ def load_sequence(
                         f"{rel} (listed here) {what}", where=f"{root / list_name}:{lineno}",
                         hint="restore the file or remove its line")
     depth_idx = nearest_within(depth_ts, rgb_ts, max_dt_s)
+    if nearest_fallback is None:
+        nearest_fallback = poses is not None
     frame_poses, valid = interpolate_poses(gt, rgb_ts, max_dt_s,
-                                           nearest_fallback=poses is not None)
-    if not valid.any():
+                                           nearest_fallback=nearest_fallback)
+    if not valid.any() and not no_groundtruth:
         raise SequenceError(
             f"no colour frame has {'ground truth' if poses is None else 'a pose'} within "
             f"{max_dt_s} s", where=gt_path,
@@ -485,9 +499,10 @@ def load_sequence(
         reasons = pose_coverage(gt, rgb_ts, valid, max_dt_s)
         for reason in (NO_POSE_OUTSIDE, NO_POSE_GAP):
             dropped[f"no_pose_{reason}"] = reasons.count(reason)
-    source = {"kind": source_kind, "path": str(gt_path.resolve()),
-              "sha256": _file_digest(gt_path), "n_samples": len(gt),
-              "span_s": [float(gt.timestamps_s[0]), float(gt.timestamps_s[-1])]}
+    source = {"kind": source_kind} if no_groundtruth else {
+        "kind": source_kind, "format": "tum", "path": str(gt_path.resolve()),
+        "sha256": _file_digest(gt_path), "n_samples": len(gt),
+        "span_s": [float(gt.timestamps_s[0]), float(gt.timestamps_s[-1])]}
     logger.info(
         "%s: %d colour frames, %d depth frames, %d without depth within %.3f s, "
         "%d without a pose from %s", root, len(frames), len(depth_ts), dropped["no_depth"],
