@@ -55,7 +55,7 @@ def _names_row(name: str, t_world_cam: np.ndarray, focal: bool = True) -> str:
 # ------------------------------------------------------------------------ format, names
 
 
-def test_format_is_told_by_the_first_data_row(tmp_path):
+def test_format_is_told_by_the_first_data_row(mini, tmp_path):
     tum = tmp_path / "t.txt"
     tum.write_text("# timestamp tx ty tz qx qy qz qw\n\n1.5 0 0 0 0 0 0 1\n")
     names = tmp_path / "n.txt"
@@ -70,10 +70,11 @@ def test_format_is_told_by_the_first_data_row(tmp_path):
     bad.write_text("# header\n1 2 3 4 5 6 7\n")
     with pytest.raises(FormatError, match=r"bad.txt:2: not a pose row \(7 columns\)"):
         detect_pose_format(bad)
-    empty = tmp_path / "empty.txt"
+    empty = tmp_path / "empty.txt"  # the TUM reader reports it
     empty.write_text("# only comments\n")
-    with pytest.raises(FormatError, match="no pose rows"):
-        detect_pose_format(empty)
+    assert detect_pose_format(empty) == FORMAT_TUM
+    with pytest.raises(FormatError, match=r"empty.txt:1: 0 pose samples"):
+        open_recording(mini.root, poses=empty)
 
 
 def test_names_are_world_to_camera_scalar_first(tmp_path):

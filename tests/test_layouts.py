@@ -151,7 +151,7 @@ def test_split_errors(seven_dir, tmp_path):
     assert_one_line_error(r, f"{bad}:1", "not a rigid camera-to-world pose")
     assert not out.exists()
     r = run_cli("build-map", scene, "-o", out, "--poses", scene / "TrainSplit.txt")
-    assert_one_line_error(r, "--poses is for TUM folders")
+    assert_one_line_error(r, f"{scene / 'TrainSplit.txt'}:1: not a pose row (1 columns)")
 
 
 def test_scannet_reader(scannet_dir):

@@ -77,9 +77,8 @@ def _data_rows(source: PathOrHandle):
 
 def detect_pose_format(source: str | Path) -> str:
     """``FORMAT_TUM`` or ``FORMAT_NAMES`` from the first data row of a pose file: 8 numbers
-    is TUM; a name that is not a number followed by 7 or 8 numbers is a names list.
-    Anything else raises ``FormatError`` naming the file and line."""
-    name = str(source)
+    is TUM; a name that is not a number followed by 7 or 8 numbers is a names list; a file
+    without rows is TUM. Anything else raises ``FormatError`` naming the file and line."""
     for name, lineno, tokens in _data_rows(source):
         if len(tokens) == 8 and all(_is_number(t) for t in tokens):
             return FORMAT_TUM
@@ -90,9 +89,7 @@ def detect_pose_format(source: str | Path) -> str:
             f"not a pose row ({len(tokens)} columns): {' '.join(tokens)[:80]!r}",
             where=f"{name}:{lineno}",
             hint="TUM: timestamp tx ty tz qx qy qz qw; or name qw qx qy qz tx ty tz [focal_px]")
-    raise FormatError("no pose rows", where=name,
-                      hint="TUM: timestamp tx ty tz qx qy qz qw; or name qw qx qy qz tx ty tz "
-                      "[focal_px]")
+    return FORMAT_TUM  # no rows: the TUM reader says so, at line 1
 
 
 @dataclass(frozen=True)
