@@ -198,6 +198,49 @@ def test_sfm_keyframes_pose_a_seven_scenes_build(kitchen, tmp_path):
     np.testing.assert_array_equal(mapped[3].t_world_cam, full.frames[30].t_world_cam)
 
 
+def test_tum_trajectory_poses_seven_scenes_frames_by_time(kitchen, tmp_path):
+    """A TUM trajectory on a 7-Scenes folder is matched by the layout's stamps (sequence
+    number * 100000 s + frame number / 30 Hz): the KinectFusion poses written so, every
+    4th frame, read back as those poses; the frames between are not interpolated (samples
+    0.27 s apart), so they have no pose."""
+    from reloc.io.tum import write_trajectory
+
+    kf = open_recording(kitchen)
+    keep = kf.frames[::4]
+    poses = np.array([f.t_world_cam for f in keep])
+    traj = tmp_path / "kf.txt"
+    write_trajectory(traj, np.array([f.timestamp_s for f in keep]), poses[:, :3], poses[:, 3:])
+    seq = open_recording(kitchen, poses=traj)
+    posed = [f for f in seq.frames if f.t_world_cam is not None]
+    assert [f.index for f in posed] == [f.index for f in keep]
+    trans, rot = pose_errors(np.array([f.t_world_cam for f in posed]), poses)
+    assert trans.max() < 1e-5 and rot.max() < 1e-4
+    assert seq.poses_source["format"] == FORMAT_TUM
+    assert keep[-1].index == 248  # frame 249 lies after the last sample
+    assert seq.dropped["no_pose_outside_trajectory"] == 1
+    assert seq.dropped["no_pose_trajectory_gap"] == 250 - len(keep) - 1
+
+
+def test_seven_scenes_keyframe_map_queries_the_other_frames(kitchen, tmp_path):
+    """A 7-Scenes map posed by every 25th SfM pose: the 240 other frames (all with depth and
+    KinectFusion ground truth) are its queries on its own folder."""
+    from reloc.build.builder import build_map
+    from reloc.evaluation.evaluator import evaluate
+
+    lines = [ln for ln in (kitchen / SFM_FILE).read_text().splitlines()
+             if ln.strip() and not ln.startswith("#")]
+    kf = tmp_path / "keyframes.txt"
+    kf.write_text("\n".join(lines[::25]) + "\n")
+    out = tmp_path / "kf.h5"
+    report = build_map(kitchen, out, poses=kf, jobs=2)
+    assert report.n_mapped == 10 and report.skipped["no_pose_not_in_file"] == 240
+    res = evaluate(kitchen, out, every=60)
+    q = res.summary["queries"]
+    assert q["source"] == "unmapped" and q["n_available"] == 240 and q["n_unposed_in_map"] == 240
+    assert [r.index for r in res.queries] == [1, 63, 126, 188]  # every 60th of the 240
+    assert res.summary["groundtruth"]["source"] == "layout"
+
+
 # ------------------------------------------------------------- evaluation, TUM frames
 
 
