@@ -21,6 +21,7 @@ import asyncio
 import hmac
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -30,13 +31,14 @@ from pathlib import Path
 from typing import Any
 
 from reloc.localization.settings import QUERY_SETTINGS, SettingError, parse_settings
+from reloc.service import openapi
 from reloc.service.handler import HTTPError
+from reloc.service.openapi import IMAGE_CONTENT_TYPES
 
 logger = logging.getLogger(__name__)
 access_logger = logging.getLogger("reloc.service.app.access")
 
 API_PREFIX = "/v1"
-IMAGE_CONTENT_TYPES = ("image/png", "image/jpeg")
 # form fields / query parameters of POST /v1/localize besides the settings
 _QUERY_FIELDS = ("timestamp", "name")
 
@@ -155,7 +157,8 @@ class Service:
             fut = self.pool.submit(data, name, timestamp_s, settings)
         except RuntimeError:  # the pool is shut down: the server is stopping
             self._release()
-            raise HTTPError(503, "shutting down", "/v1/localize") from None
+            raise HTTPError(503, "shutting down", "/v1/localize", "retry later",
+                            headers={"Retry-After": str(self.config.retry_after_s)}) from None
         fut.add_done_callback(self._release)
         try:
             return await asyncio.wait_for(asyncio.wrap_future(fut), self.config.timeout_s)
@@ -189,6 +192,17 @@ async def _once(data: bytes) -> AsyncIterator[bytes]:
     yield data
 
 
+def _fields(items: Any) -> dict[str, str]:
+    """``items`` (key, value) as a dict; a key given twice is a 422 (which one counts would
+    be a guess)."""
+    fields: dict[str, str] = {}
+    for key, value in items:
+        if key in fields:
+            raise HTTPError(422, "given more than once", key, "give each field once")
+        fields[key] = value
+    return fields
+
+
 async def _parse_request(request: Any, limit: int) -> tuple[bytes, dict[str, str], str]:
     """The image bytes, the other fields (query string, then form fields) and the upload's
     file name, from a multipart form (field ``image``) or a raw image body."""
@@ -200,7 +214,7 @@ async def _parse_request(request: Any, limit: int) -> tuple[bytes, dict[str, str
                         "send multipart/form-data with a file field 'image', or the image "
                         "as the body with Content-Type " + " or ".join(IMAGE_CONTENT_TYPES))
     body = await _read_body(request.stream(), request.headers.get("content-length"), limit)
-    fields = dict(request.query_params)
+    fields = _fields(request.query_params.multi_items())
     if ctype != "multipart/form-data":
         return body, fields, ""
     parser = MultiPartParser(request.headers, _once(body), max_files=1,
@@ -211,14 +225,16 @@ async def _parse_request(request: Any, limit: int) -> tuple[bytes, dict[str, str
     except MultiPartException as exc:
         raise HTTPError(400, f"malformed multipart form: {exc.message}", "body") from None
     upload = None
+    texts = []
     for key, value in form.multi_items():
         if isinstance(value, str):
-            fields[key] = value
-        elif key == "image":
+            texts.append((key, value))
+        elif key == "image" and upload is None:
             upload = value
         else:
             raise HTTPError(422, f"unexpected file field {key!r}", key,
-                            "send the image in the field 'image'")
+                            "send one image, in the field 'image'")
+    fields.update(_fields(texts))  # a form field overrides the query string's
     if upload is None:
         raise HTTPError(400, "the form has no file field 'image'", "image")
     return await upload.read(), fields, upload.filename or ""
@@ -237,6 +253,8 @@ def _split_fields(fields: dict[str, str], filename: str
             timestamp_s = float(text)
         except ValueError:
             raise HTTPError(422, f"{text!r} is not a number", "timestamp") from None
+        if not math.isfinite(timestamp_s):
+            raise HTTPError(422, f"{text!r} is not a finite number", "timestamp")
     elif name:
         timestamp_s = timestamp_from_name(name)
     try:
@@ -246,26 +264,21 @@ def _split_fields(fields: dict[str, str], filename: str
     return name, timestamp_s, settings
 
 
-_LOCALIZE_DOC = {
-    "requestBody": {"required": True, "content": {
-        "multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": {
-            "image": {"type": "string", "format": "binary"},
-            "name": {"type": "string", "description": "echoed as 'image' in the answer"},
-            "timestamp": {"type": "number", "description": "seconds (default: from name)"},
-            **{k: {"type": {int: "integer", float: "number", bool: "boolean"}[s.kind],
-                   "description": f"{s.help} {s.describe()}, default {s.default}"}
-               for k, s in QUERY_SETTINGS.items()}}}},
-        **{t: {"schema": {"type": "string", "format": "binary"}} for t in IMAGE_CONTENT_TYPES},
-    }},
-}
-
-
 def create_app(service: Service) -> Any:
-    """The FastAPI application of ``service`` (the lifespan starts loading its map)."""
+    """The FastAPI application of ``service`` (the lifespan starts loading its map).
+
+    Its OpenAPI document (``/openapi.json``) is FastAPI's for the routes, completed by
+    ``reloc.service.openapi`` (every status with its schema; see there how an endpoint
+    declares its own). ``/docs`` (Swagger UI) and ``/redoc`` load their scripts from
+    this server (the ``fastapi-offline`` package ships them), not from a CDN, so they
+    work on a robot without internet."""
     import contextlib
 
-    from fastapi import FastAPI, Request
+    from fastapi import Request
+    from fastapi.exceptions import RequestValidationError
     from fastapi.responses import JSONResponse, Response
+    from fastapi_offline import FastAPIOffline
+    from starlette.exceptions import HTTPException as StarletteHTTPException
 
     from reloc import __version__
 
@@ -275,23 +288,45 @@ def create_app(service: Service) -> Any:
         yield
         service.close()
 
-    app = FastAPI(title="reloc", version=__version__, lifespan=lifespan,
-                  description="Camera relocalization against a reloc map.")
+    app = FastAPIOffline(title="reloc", version=__version__, lifespan=lifespan,
+                         static_url="/docs-assets",
+                         description="Camera relocalization against a reloc map: POST an "
+                                     "image to /v1/localize, get its pose.")
 
     def error_response(exc: HTTPError) -> Response:
         return JSONResponse(exc.body, status_code=exc.status, headers=exc.headers)
+
+    # refusals of the framework (404, 405, a typed parameter's 422) in the error schema too
+    @app.exception_handler(StarletteHTTPException)
+    async def http_exception(request, exc):
+        return error_response(HTTPError(exc.status_code, str(exc.detail), request.url.path,
+                                        headers=dict(exc.headers or {})))
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request, exc):
+        first = exc.errors()[0] if exc.errors() else {}
+        where = ".".join(str(p) for p in first.get("loc", ())[1:]) or request.url.path
+        return error_response(HTTPError(422, first.get("msg", "invalid request"), where))
 
     def not_ready() -> HTTPError:
         what = "the map could not be loaded" if service.load_error else "the map is loading"
         return HTTPError(503, what, str(service.map_path), "retry later",
                          headers={"Retry-After": str(service.config.retry_after_s)})
 
-    @app.get(f"{API_PREFIX}/health", summary="ready (200) once the map is loaded, else 503")
+    @app.get(f"{API_PREFIX}/health", summary="ready (200) once the map is loaded, else 503",
+             responses={200: {"description": "every worker has loaded the map",
+                              "content": {"application/json": {
+                                  "schema": openapi.schema_ref("Health")}}},
+                        503: {"description": "loading, a worker being replaced, or the map "
+                                             "could not be loaded ('failed', with 'error')",
+                              "content": {"application/json": {
+                                  "schema": openapi.schema_ref("Health")}}}})
     async def health():
         status, body = service.health()
         return JSONResponse(body, status_code=status)
 
-    @app.get(f"{API_PREFIX}/map", summary="the map, as reloc info --json")
+    @app.get(f"{API_PREFIX}/map", summary="the map, as reloc info --json",
+             responses=openapi.responses(openapi.schema_ref("MapInfo"), 503))
     async def map_info():
         if not service.ready:
             return error_response(not_ready())
@@ -315,9 +350,23 @@ def create_app(service: Service) -> Any:
 
     # (FastAPI injects by annotation; with postponed annotations a local name is not found)
     localize.__annotations__["request"] = Request
-    app.post(f"{API_PREFIX}/localize", openapi_extra=_LOCALIZE_DOC,
-             summary="localize one image: the JSON of reloc query --json")(localize)
+    app.post(f"{API_PREFIX}/localize", openapi_extra=openapi.localize_request(),
+             summary="localize one image: the JSON of reloc query --json",
+             responses=openapi.responses(openapi.schema_ref("Localization"),
+                                         400, 413, 415, 422, 503, 504,
+                                         ok_description="localized, or no match (the "
+                                                        "reason in 'reason')"))(localize)
 
+    fastapi_openapi = app.openapi
+
+    def document() -> dict[str, Any]:
+        if getattr(app, "_reloc_document", None) is None:
+            app._reloc_document = openapi.finish(fastapi_openapi(),
+                                                 token_required=service.config.token
+                                                 is not None)
+        return app._reloc_document
+
+    app.openapi = document
     return _guard(app, service.config.token)
 
 

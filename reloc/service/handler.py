@@ -25,6 +25,17 @@ class HTTPError(Exception):
         return cls(status, exc.message, exc.where, exc.hint)
 
 
+def camera_hint(localizer: Any) -> str:
+    """What a client sending an image of the wrong size is told: the size the server's
+    camera takes, and that the camera was fixed when the server started."""
+    cam = localizer.camera
+    data = getattr(localizer, "data", None)
+    whose = ("the map's camera" if data is not None and cam == data.camera
+             else "the camera of its --camera")
+    return (f"this server was started with {whose} {cam.name!r}, which takes "
+            f"{cam.width}x{cam.height} images: send images of that camera at that size")
+
+
 def localize_bytes(localizer: Any, data: bytes, name: str, timestamp_s: float | None,
                    settings: dict[str, Any]) -> str:
     """One query (in a worker): decode, localize, the JSON line. Raises HTTPError."""
@@ -36,7 +47,8 @@ def localize_bytes(localizer: Any, data: bytes, name: str, timestamp_s: float | 
     try:
         image = decode_gray(data, (cam.width, cam.height), where=name or "image")
     except ImageSizeError as exc:
-        raise HTTPError.from_reloc(422, exc) from None
+        # "pass --camera" is advice for a local query: a client cannot choose the camera
+        raise HTTPError(422, exc.message, exc.where, camera_hint(localizer)) from None
     except ImageError as exc:
         raise HTTPError.from_reloc(400, exc) from None
     if settings:
