@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import ipaddress
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from reloc.cli.commands import (
     query_camera_option,
     verbosity_options,
 )
-from reloc.cli.main import FiniteFloatRange, cli
+from reloc.cli.main import FiniteFloatRange, Terminated, cli
 from reloc.core.errors import RelocError
 
 SERVE_EXTRA_HINT = 'pip install "reloc[serve]"'
@@ -46,12 +47,14 @@ def read_token(path: Path) -> str:
 
 
 def _require_serve_extra() -> None:
-    """RelocError naming the extra unless fastapi, uvicorn and python-multipart are there
+    """RelocError naming the extra unless fastapi, uvicorn, python-multipart and
+    fastapi-offline (the /docs page's scripts) are there
     (looked up, not imported: that happens when the server starts)."""
     from importlib.util import find_spec
 
     for modules, package in ((("fastapi",), "fastapi"), (("uvicorn",), "uvicorn"),
-                             (("python_multipart", "multipart"), "python-multipart")):
+                             (("python_multipart", "multipart"), "python-multipart"),
+                             (("fastapi_offline",), "fastapi-offline")):
         if not any(find_spec(m) for m in modules):
             raise RelocError(f"reloc serve needs the 'serve' extra ({package} is not "
                              "installed)", hint=SERVE_EXTRA_HINT)
@@ -136,5 +139,11 @@ def serve_cmd(map_path, host, port, workers, in_process, queue, max_body_mb, tim
                    + (", token required)" if token else ")"), err=True)
     # picklable: with several workers each worker process loads the map with it
     load = functools.partial(load_localizer, map_path, config, cam)
-    run_server(load, map_path, serve_config,
-               host=host, port=port, certfile=certfile, keyfile=keyfile)
+    stopped_by = run_server(load, map_path, serve_config,
+                            host=host, port=port, certfile=certfile, keyfile=keyfile)
+    # the exit code says how it ended (130 / 143), also when the signal was ignored at
+    # start and uvicorn's re-raise of it therefore did nothing
+    if stopped_by == signal.SIGINT:
+        raise KeyboardInterrupt
+    if stopped_by == signal.SIGTERM:
+        raise Terminated

@@ -42,7 +42,8 @@ def _free_port() -> int:
 class Server:
     """``reloc serve`` in a subprocess; ``stderr`` holds its access log."""
 
-    def __init__(self, tmp: Path, map_path: Path, *args: str, token: str | None = None):
+    def __init__(self, tmp: Path, map_path: Path, *args: str, token: str | None = None,
+                 preexec_fn=None):
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = tmp / f"serve-{self.port}.log"
@@ -50,7 +51,8 @@ class Server:
         self._err = self.log.open("wb")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "reloc", "serve", "--map", str(map_path), "--port",
-             str(self.port), *args], stdout=subprocess.DEVNULL, stderr=self._err)
+             str(self.port), *args], stdout=subprocess.DEVNULL, stderr=self._err,
+            preexec_fn=preexec_fn)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             assert self.proc.poll() is None, self.stderr()
@@ -160,14 +162,18 @@ def test_reloc_query_server_prints_what_the_local_query_prints(server, images, f
     one_l = run_cli("query", "--map", fr1_map, images[1])
     assert one_r.exit_code == one_l.exit_code == 0
     assert one_r.stdout.splitlines()[:-1] == one_l.stdout.splitlines()[:-1]
-    # a bad image reads the same: the same one-line error, exit 2
+    # a bad image reads the same: the same one-line error, exit 2; but the hint differs:
+    # a client cannot pass --camera, the server's camera was chosen when it started
     bad = tmp_path / "small.png"
     bad.write_bytes(_wrong_size_png(images[0]))
     err_r = run_cli("query", "--server", server.url, bad)
     err_l = run_cli("query", "--map", fr1_map, bad)
     assert err_r.exit_code == err_l.exit_code == 2
-    assert stderr_of(err_r) == stderr_of(err_l)
-    assert "image is 320x240, the camera model expects 640x480" in stderr_of(err_r)
+    what = f"reloc: error: {bad}: image is 320x240, the camera model expects 640x480 ("
+    assert stderr_of(err_l).startswith(what) and "pass --camera" in stderr_of(err_l)
+    assert stderr_of(err_r).strip() == what + (
+        "this server was started with the map's camera 'fr1', which takes 640x480 images: "
+        "send images of that camera at that size)")
     # options that belong to the server are refused
     assert run_cli("query", "--server", server.url, "--retrieval", "exact",
                    images[0]).exit_code == 2
@@ -574,3 +580,150 @@ def test_serve_without_the_extra_names_it(tmp_path, monkeypatch):
     lines = stderr_of(res).strip().splitlines()
     assert lines == ["reloc: error: reloc serve needs the 'serve' extra (fastapi is not "
                      'installed) (pip install "reloc[serve]")']
+
+
+# ------------------------------------------ the OpenAPI document, /docs, Ctrl-C
+# (on a small synthetic map: these need no real data)
+
+
+@pytest.fixture(scope="module")
+def synth_map(tmp_path_factory) -> Path:
+    """A 15-frame synthetic recording mapped, every 5th frame held out."""
+    from reloc.build.builder import build_map
+    from reloc.retrieval.index import DEFAULT_INDEX
+    from reloc.synth import synthesize_sequence
+
+    tmp = tmp_path_factory.mktemp("synth_serve")
+    synthesize_sequence(tmp / "room", n_frames=15, seed=0)
+    build_map(tmp / "room", tmp / "room.h5", holdout_every=5, holdout_offset=0, jobs=1,
+              index=DEFAULT_INDEX)
+    return tmp / "room.h5"
+
+
+TOKEN = "t0ken-for-schemathesis"
+
+
+@pytest.fixture(scope="module")
+def synth_server(tmp_path_factory, synth_map: Path):
+    tmp = tmp_path_factory.mktemp("synth_server")
+    (tmp / "token").write_text(TOKEN)
+    s = Server(tmp, synth_map, "--workers", "1", "--token-file", str(tmp / "token"),
+               token=TOKEN)
+    yield s
+    s.stop()
+
+
+def test_the_document_states_statuses_schemas_and_ranges(synth_server):
+    from reloc.localization.settings import QUERY_SETTINGS
+
+    doc = httpx.get(synth_server.url + "/openapi.json", headers=synth_server.headers).json()
+    localize = doc["paths"]["/v1/localize"]["post"]
+    assert set(localize["responses"]) == {"200", "400", "401", "413", "415", "422", "503",
+                                          "504"}
+    assert localize["responses"]["200"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/Localization"}
+    for status in ("400", "401", "413", "415", "422", "503", "504"):
+        assert localize["responses"][status]["content"]["application/json"]["schema"] == {
+            "$ref": "#/components/schemas/Error"}, status
+    assert "Retry-After" in localize["responses"]["503"]["headers"]
+    # every operation: 401 with the bearer scheme (the server has a token)
+    for path, item in doc["paths"].items():
+        for op in item.values():
+            assert "401" in op["responses"] and op["security"] == [{"bearer": []}], path
+    assert doc["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+    # the ranges are constraints, the same as QUERY_SETTINGS' (query and form alike)
+    form = localize["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
+    query = {p["name"]: p["schema"] for p in localize["parameters"]}
+    expected = {"top_k": ("integer", {"minimum": 1, "maximum": 100}),
+                "ratio": ("number", {"exclusiveMinimum": 0.0, "maximum": 1.0}),
+                "mutual": ("boolean", {}),
+                "min_matches": ("integer", {"minimum": 4}),
+                "min_inliers": ("integer", {"minimum": 4}),
+                "min_match_ratio": ("number", {"minimum": 0.0, "maximum": 1.0}),
+                "ransac_px": ("number", {"exclusiveMinimum": 0.0, "maximum": 50.0})}
+    assert set(expected) == set(QUERY_SETTINGS)
+    for name, (kind, bounds) in expected.items():
+        for schema in (form[name], query[name]):
+            got = {k: v for k, v in schema.items() if k in ("minimum", "maximum",
+                                                              "exclusiveMinimum")}
+            assert schema["type"] == kind and got == bounds, (name, schema)
+    assert doc["components"]["schemas"]["Error"]["required"] == ["error", "where"]
+    assert "HTTPValidationError" not in doc["components"]["schemas"]
+
+
+def test_schemathesis_finds_nothing_with_all_checks(synth_server, synth_map, tmp_path):
+    """schemathesis (examples, coverage and fuzzing phases, every check) against the
+    running server: every answer's status, content type, headers and body must be what
+    the document says, schema-valid requests accepted, invalid ones refused."""
+    out = tmp_path / "schemathesis.txt"
+    env = {**os.environ, "SCHEMATHESIS_HOOKS": str(Path(__file__).with_name(
+        "schemathesis_hooks.py")), "RELOC_TEST_FRAMES": str(synth_map.parent / "room" / "rgb")}
+    with out.open("wb") as f:
+        rc = subprocess.run(
+            [sys.executable, "-m", "schemathesis.cli", "run",
+             synth_server.url + "/openapi.json", "--checks", "all",
+             "--header", f"Authorization: Bearer {TOKEN}", "--max-examples", "25",
+             "--seed", "1", "--workers", "1", "--no-color", "--request-timeout", "60",
+             "--report-dir", str(tmp_path / "report")],
+            stdout=f, stderr=subprocess.STDOUT, env=env, timeout=300, cwd=tmp_path).returncode
+    text = out.read_text(errors="replace")
+    assert rc == 0, "\n".join(ln[:300] for ln in text.splitlines()[-80:])
+    assert "No issues found" in text
+    # it sent real queries (answered 200 and checked against the schema), refusals of
+    # each kind, and requests without the token
+    seen = {(e["path"], e["status"]) for e in synth_server.access_log()}
+    assert {("/v1/localize", s) for s in (200, 401, 415, 422)} <= seen, seen
+    assert {("/v1/health", 200), ("/v1/map", 200), ("/v1/map", 401)} <= seen, seen
+
+
+def test_docs_pages_need_no_internet(synth_server):
+    import re
+
+    for page, script in (("/docs", "swagger-ui-bundle.js"), ("/redoc", "redoc.standalone.js")):
+        html = httpx.get(synth_server.url + page, headers=synth_server.headers).text
+        assert not re.search(r"(src|href)=[\"']?(https?:)?//", html), html  # no other host
+        urls = re.findall(r"(?:src|href)=[\"']?(/[^\"' >]+)", html)
+        assert any(u.endswith(script) for u in urls), urls
+        for url in urls:
+            r = httpx.get(synth_server.url + url, headers=synth_server.headers)
+            assert r.status_code == 200 and len(r.content) > 1000, url
+        assert "/openapi.json" in html
+    js = httpx.get(synth_server.url + "/docs-assets/swagger-ui-bundle.js",
+                   headers=synth_server.headers).text
+    assert "SwaggerUIBundle" in js
+
+
+def test_wrong_size_names_the_servers_camera(synth_server, synth_map, tmp_path):
+    frame = sorted((synth_map.parent / "room" / "rgb").glob("*.png"))[0]
+    r = synth_server.post(_wrong_size_png(frame), name="small.png")
+    assert r.status_code == 422
+    assert r.json() == {
+        "error": "image is 320x240, the camera model expects 640x480", "where": "small.png",
+        "hint": "this server was started with the map's camera 'camera', which takes "
+                "640x480 images: send images of that camera at that size"}
+    # with --camera: that camera is named (and a Ctrl-C ends the server with 130)
+    s = Server(tmp_path, synth_map, "--workers", "1", "--camera", "fr3")
+    try:
+        r = s.post(_wrong_size_png(frame), name="small.png")
+        assert r.status_code == 422 and r.json()["hint"].startswith(
+            "this server was started with --camera 'fr3', which takes 640x480 images")
+        s.proc.send_signal(signal.SIGINT)
+        assert s.proc.wait(30) == 130
+        assert "reloc: interrupted" in s.stderr()
+    finally:
+        s.stop()
+
+
+def test_sigint_exits_130_also_when_it_was_ignored_at_start(synth_map, tmp_path):
+    """A background job of a non-interactive shell (``reloc serve ... &``) starts with
+    SIGINT ignored; uvicorn stops on it all the same, and the exit code must say so
+    (it was 0: uvicorn's re-raise of the signal hit the ignoring handler)."""
+    s = Server(tmp_path, synth_map, "--workers", "2",
+               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        assert _health(s)[0] == 200
+        s.proc.send_signal(signal.SIGINT)
+        assert s.proc.wait(60) == 130
+        assert "reloc: interrupted" in s.stderr() and "Traceback" not in s.stderr()
+    finally:
+        s.stop()

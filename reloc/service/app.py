@@ -416,10 +416,24 @@ def _guard(app: Any, token: str | None) -> Any:
 
 def run_server(load: Callable[[], Any], map_path: str | Path, config: ServeConfig, *,
                host: str = "127.0.0.1", port: int = 8765, certfile: str | Path | None = None,
-               keyfile: str | Path | None = None) -> None:
+               keyfile: str | Path | None = None) -> int | None:
     """Serve until SIGINT/SIGTERM (uvicorn's graceful shutdown: the listening socket is
-    closed, requests in flight are answered). Raises the map's load error, if any."""
+    closed, requests in flight are answered). Raises the map's load error, if any.
+
+    Returns the signal that stopped the server (None: it stopped for another reason).
+    uvicorn raises that signal again once it has shut down, so with the default handlers
+    a SIGINT ends in ``KeyboardInterrupt`` before this returns; but a process started with
+    SIGINT ignored (a background job of a non-interactive shell) is still stopped by it
+    and returns here, and the caller tells how it ended (``reloc serve``: exit 130)."""
     import uvicorn
+
+    class _Server(uvicorn.Server):
+        stop_signal: int | None = None
+
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if self.stop_signal is None:
+                self.stop_signal = sig
+            super().handle_exit(sig, frame)
 
     holder: dict[str, Any] = {}
 
@@ -431,7 +445,8 @@ def run_server(load: Callable[[], Any], map_path: str | Path, config: ServeConfi
                                access_log=False, lifespan="on", server_header=False,
                                ssl_certfile=None if certfile is None else str(certfile),
                                ssl_keyfile=None if keyfile is None else str(keyfile))
-    server = holder["server"] = uvicorn.Server(uv_config)
+    server = holder["server"] = _Server(uv_config)
     server.run()
     if service.load_error is not None:
         raise service.load_error
+    return server.stop_signal

@@ -30,8 +30,7 @@ def camera_hint(localizer: Any) -> str:
     camera takes, and that the camera was fixed when the server started."""
     cam = localizer.camera
     data = getattr(localizer, "data", None)
-    whose = ("the map's camera" if data is not None and cam == data.camera
-             else "the camera of its --camera")
+    whose = "the map's camera" if data is not None and cam == data.camera else "--camera"
     return (f"this server was started with {whose} {cam.name!r}, which takes "
             f"{cam.width}x{cam.height} images: send images of that camera at that size")
 
