@@ -396,15 +396,41 @@ def retrieval(results: Results) -> tuple[str, list[str]]:
 
 
 def serve(results: Results) -> tuple[str, list[str]]:
+    s = results("serve")
     rows = []
-    for r in results("serve")["levels"]:
+    for r in s["levels"]:
         rows.append([str(r["clients"]), str(r["answers"]), num(r["throughput_qps"]),
-                     ratio(r["speedup_vs_1_client"]), f"{r['p50_ms']:.0f}", f"{r['p95_ms']:.0f}",
-                     f"{r['p99_ms']:.0f}", ratio(r["p95_over_p50"]), str(r["errors"]),
-                     str(r["wrong"]), ratio(r["server_cores"]), f"{r['client_cores']:.3f}"])
-    header = ["clients", "answers", "queries/s", "× 1 client", "p50 ms", "p95 ms", "p99 ms",
-              "p95 / p50", "errors", "wrong", "server cores", "client cores"]
-    return table(header, rows), ["serve"]
+                     num(r["ideal_qps"]), pct(r["of_ideal"]), f"{r['p50_ms']:.0f}",
+                     f"{r['p95_ms']:.0f}", f"{r['p99_ms']:.0f}", ratio(r["p95_over_p50"]),
+                     str(r["errors"]), str(r["wrong"]), ratio(r["server_cores"]),
+                     f"{r['client_cores']:.3f}"])
+    header = ["clients", "answers", "queries/s", "ideal queries/s", "of ideal", "p50 ms",
+              "p95 ms", "p99 ms", "p95 / p50", "errors", "wrong", "server cores",
+              "client cores"]
+    t = table(header, rows)
+    t += "\n\n" + wrap(
+        f"Ideal: the single client's {num(s['levels'][0]['throughput_qps'])} queries/s times "
+        f"min(clients, {s['workers']} workers, {s['usable_cores']} usable cores).")
+    return t, ["serve"]
+
+
+def serve_latency(results: Results) -> tuple[str, list[str]]:
+    s = results("serve")
+    lat = s["latency_1_client"]
+    lib, default = lat["in_process"], lat["in_process_default"]
+    rows = [["one client over HTTP (`ServiceClient`)", ms(lat["client_p50_ms"])],
+            ["its query in the server's worker (the answers' `timings_ms.total`)",
+             ms(lat["server_pipeline_p50_ms"])],
+            ["decoding the PNG (timed in the benchmark's process)", ms(lib["decode_p50_ms"])],
+            ["encoding the JSON answer (timed in the benchmark's process)",
+             ms(lib["encode_p50_ms"])],
+            ["HTTP, the form and the pipe to the worker and back (the rest)",
+             ms(lat["http_p50_ms"])],
+            [f"the query in the benchmark's process, {lib['threads']} thread (as a worker)",
+             ms(lib["localize_p50_ms"])],
+            [f"the query in the benchmark's process, default config ({default['threads']} "
+             "threads, as bench_query)", ms(default["localize_p50_ms"])]]
+    return table(["p50 of one query, same frames, same run", "ms"], rows), ["serve"]
 
 
 def serve_memory(results: Results) -> tuple[str, list[str]]:
@@ -418,6 +444,8 @@ def serve_memory(results: Results) -> tuple[str, list[str]]:
                  pct(s["server_rss_growth"])])
     b = s["baseline_reloc_query"]
     t = table([f"server memory, {s['server_processes']} processes", "PSS", "RSS"], rows)
+    if b is None:  # bench_serve --no-baseline
+        return t, ["serve"]
     t += "\n\n" + wrap(
         f"Baseline in the same run: `reloc query --jobs {b['jobs']} --json` on the same "
         f"{b['images']} images answers {num(b['throughput_qps'])} queries/s end to end, "
@@ -612,6 +640,7 @@ TABLES: dict[str, Callable[[Results], tuple[str, list[str]]]] = {
     "growth-stages": growth_stages,
     "retrieval": retrieval,
     "serve": serve,
+    "serve-latency": serve_latency,
     "serve-memory": serve_memory,
     "distributed-build": distributed_build,
     "distributed-query": distributed_query,
@@ -667,8 +696,14 @@ def check(results: Results | None = None) -> list[str]:
     for doc in doc_files():
         text = doc.read_text(encoding="utf-8")
         for m in REGION.finditer(text):
-            if m.group("body") != render(m.group("name"), doc, results):
-                stale.append(f"{doc.relative_to(REPO_DIR)}: {m.group('name')}")
+            where = f"{doc.relative_to(REPO_DIR)}: {m.group('name')}"
+            try:
+                body = render(m.group("name"), doc, results)
+            except KeyError as exc:  # a table that reads a field its JSON lacks
+                stale.append(f"{where} (the results lack {exc}: rerun the benchmark)")
+                continue
+            if m.group("body") != body:
+                stale.append(where)
     return stale
 
 
