@@ -727,3 +727,35 @@ def test_sigint_exits_130_also_when_it_was_ignored_at_start(synth_map, tmp_path)
         assert "reloc: interrupted" in s.stderr() and "Traceback" not in s.stderr()
     finally:
         s.stop()
+
+
+def test_the_document_covers_an_added_endpoint(tmp_path, monkeypatch):
+    """An endpoint added by a router gets the token's 401 and the error schema of its
+    parameters' 422 in the document, and answers a bad parameter in that schema."""
+    from fastapi import APIRouter
+    from starlette.testclient import TestClient
+
+    from reloc.service.app import create_app
+
+    router = APIRouter()
+
+    @router.post("/v1/echo/{n}")
+    async def echo(n: int):
+        return {"n": n}
+
+    service, _ = _blocking_app(tmp_path, monkeypatch, token="tok")
+    client = TestClient(create_app(service, routers=[router]))
+    headers = {"Authorization": "Bearer tok"}
+    doc = client.get("/openapi.json", headers=headers).json()
+    answers = doc["paths"]["/v1/echo/{n}"]["post"]["responses"]
+    assert answers["401"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/Error"}
+    assert answers["422"]["content"]["application/json"]["schema"] == {
+        "$ref": "#/components/schemas/Error"}
+    assert "HTTPValidationError" not in doc["components"]["schemas"]
+    r = client.post("/v1/echo/x", headers=headers)
+    assert r.status_code == 422 and r.json()["where"] == "n" and r.json()["error"]
+    assert client.post("/v1/echo/7", headers=headers).json() == {"n": 7}
+    assert client.post("/v1/echo/7").status_code == 401
+    r = client.get("/v1/nothing", headers=headers)
+    assert r.status_code == 404 and r.json() == {"error": "Not Found", "where": "/v1/nothing"}

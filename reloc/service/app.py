@@ -24,7 +24,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
@@ -264,8 +264,10 @@ def _split_fields(fields: dict[str, str], filename: str
     return name, timestamp_s, settings
 
 
-def create_app(service: Service) -> Any:
-    """The FastAPI application of ``service`` (the lifespan starts loading its map).
+def create_app(service: Service, routers: Iterable[Any] = ()) -> Any:
+    """The FastAPI application of ``service`` (the lifespan starts loading its map), with
+    the endpoints of ``routers`` (``fastapi.APIRouter``) besides its own, behind the token
+    check and the access log.
 
     Its OpenAPI document (``/openapi.json``) is FastAPI's for the routes, completed by
     ``reloc.service.openapi`` (every status with its schema; see there how an endpoint
@@ -326,7 +328,8 @@ def create_app(service: Service) -> Any:
         return JSONResponse(body, status_code=status)
 
     @app.get(f"{API_PREFIX}/map", summary="the map, as reloc info --json",
-             responses=openapi.responses(openapi.schema_ref("MapInfo"), 503))
+             responses=openapi.responses(openapi.schema_ref("MapInfo"), 503, descriptions={
+                 503: "the map is loading or could not be loaded"}))
     async def map_info():
         if not service.ready:
             return error_response(not_ready())
@@ -356,15 +359,16 @@ def create_app(service: Service) -> Any:
                                          400, 413, 415, 422, 503, 504,
                                          ok_description="localized, or no match (the "
                                                         "reason in 'reason')"))(localize)
+    for router in routers:
+        app.include_router(router)
 
-    fastapi_openapi = app.openapi
+    fastapi_openapi = app.openapi  # FastAPI's, cached in app.openapi_schema
 
     def document() -> dict[str, Any]:
-        if getattr(app, "_reloc_document", None) is None:
-            app._reloc_document = openapi.finish(fastapi_openapi(),
-                                                 token_required=service.config.token
-                                                 is not None)
-        return app._reloc_document
+        if app.openapi_schema is None:
+            app.openapi_schema = openapi.finish(fastapi_openapi(),
+                                                token_required=service.config.token is not None)
+        return app.openapi_schema
 
     app.openapi = document
     return _guard(app, service.config.token)

@@ -17,7 +17,8 @@ FastAPI writes the paths from the routes; this module gives them what it cannot 
   replaced by the error schema the app answers it with.
 
 A new endpoint declares ``responses=responses(ITS_SCHEMA, 400, 503, ...)`` with the
-statuses it gives; ``SCHEMAS`` takes its answer's schema if others refer to it.
+statuses it gives (its answer's schema inline, or ``schema_ref`` of a ``SCHEMAS`` entry;
+``descriptions`` says when it gives a status, if not as ``STATUS_DESCRIPTIONS`` does).
 """
 
 from __future__ import annotations
@@ -147,17 +148,17 @@ def _json(schema: dict[str, Any]) -> dict[str, Any]:
     return {"application/json": {"schema": schema}}
 
 
-def responses(ok: dict[str, Any] | None, *statuses: int, ok_description: str = "the answer"
-              ) -> dict[int, dict[str, Any]]:
-    """FastAPI ``responses=``: 200 with the schema ``ok`` (a schema or a ``$ref`` made by
-    the name of a ``SCHEMAS`` entry, e.g. ``schema_ref("Health")``) and each of ``statuses``
-    with the error schema."""
+def responses(ok: dict[str, Any] | None, *statuses: int, ok_description: str = "the answer",
+              descriptions: dict[int, str] | None = None) -> dict[int, dict[str, Any]]:
+    """FastAPI ``responses=``: 200 with the schema ``ok`` (a schema, or ``schema_ref`` of a
+    ``SCHEMAS`` entry) and each of ``statuses`` with the error schema, described by
+    ``descriptions`` or else ``STATUS_DESCRIPTIONS``."""
     out: dict[int, dict[str, Any]] = {}
     if ok is not None:
         out[200] = {"description": ok_description, "content": _json(ok)}
     for status in statuses:
-        out[status] = {"description": STATUS_DESCRIPTIONS[status],
-                       "content": _json(_ref("Error"))}
+        text = (descriptions or {}).get(status) or STATUS_DESCRIPTIONS[status]
+        out[status] = {"description": text, "content": _json(_ref("Error"))}
         if status == 503:
             out[status]["headers"] = copy.deepcopy(_RETRY_AFTER)
     return out
