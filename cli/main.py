@@ -293,4 +293,4 @@ def main() -> None:
 
 
 # Commands register themselves on import.
-from reloc.cli import commands, demo, evaluate, query, serve  # noqa: E402,F401
+from reloc.cli import commands, demo, evaluate, query, serve, track  # noqa: E402,F401
