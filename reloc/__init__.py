@@ -10,7 +10,8 @@ The entry points (imported on first use, so ``import reloc`` stays light)::
 
 ``reloc.evaluate(sequence_dir, map)`` measures a map on frames with ground truth;
 ``LocalizeConfig`` and ``OrbConfig`` hold the settings of queries and of map building;
-``reloc.load_map`` opens a map or a map set (``MapSet``, several maps queried as one).
+``reloc.load_map`` opens a map or a map set (``MapSet``, several maps queried as one);
+``reloc.Tracker(localizer)`` localizes a camera stream frame by frame (``Tracker.track``).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
         load_localizer,
     )
     from reloc.localization.mapset import MapSet
+    from reloc.localization.tracker import TrackConfig, TrackedFrame, Tracker
     from reloc.service.client import ServiceClient
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -61,6 +63,8 @@ _LAZY = {
     "OrbConfig": "reloc.features.orb", "Camera": "reloc.core.camera",
     "ServiceClient": "reloc.service.client",
     "MapSet": "reloc.localization.mapset", "load_map": "reloc.distributed.cluster",
+    "Tracker": "reloc.localization.tracker", "TrackConfig": "reloc.localization.tracker",
+    "TrackedFrame": "reloc.localization.tracker",
 }
 
 
@@ -87,6 +91,9 @@ __all__ = [
     "Localization",
     "load_map",
     "MapSet",
+    "Tracker",
+    "TrackConfig",
+    "TrackedFrame",
     "evaluate",
     "EvaluationResult",
     "OrbConfig",
