@@ -20,6 +20,7 @@ are relocalized until one succeeds ("relocalized"), then tracking resumes ("trac
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -184,6 +185,7 @@ class Tracker:
         self._last_s: float | None = None
         self._dt_s: float | None = None  # time between _prev and _last
         self._anchor = 0  # the mapped frame with most inliers in the last posed frame
+        self._search_cache: tuple[tuple[int, ...], ProjectionSearch] | None = None
 
     @property
     def is_tracking(self) -> bool:
@@ -309,10 +311,9 @@ class Tracker:
         ``search_radii_px`` in turn (``localmap.verify``'s loop, without seed matches)."""
         cfg, loc = self.config, self.localizer
         data, K = loc.data, loc.camera.K
-        size = (loc.camera.width, loc.camera.height)
         sigma = data.orb_config.scale_factor ** feats.octave.astype(np.float64)
         chi2 = float(loc.config.pnp_ransac_px) ** 2
-        search = ProjectionSearch(feats, data, frames, K, size, threads=loc.config.threads)
+        search = self._projection_search(feats, frames)
         pairs = np.zeros((0, 3), np.int64)
         inl = np.zeros(0, bool)
         ref = None
@@ -336,6 +337,22 @@ class Tracker:
             inl = ref.inliers if use is pairs else np.zeros(len(pairs), bool)
         assert ref is not None
         return _Attempt(ref, pairs, frames, position_cov_m2(ref))
+
+    def _projection_search(self, feats: QueryFeatures, frames: np.ndarray) -> ProjectionSearch:
+        """A ``ProjectionSearch`` of ``frames`` for this frame's features; the map side (the
+        points of the frames, gathered once) is reused while the frames stay the same."""
+        key = tuple(int(f) for f in frames)
+        cached = self._search_cache
+        if cached is None or cached[0] != key:
+            loc = self.localizer
+            search = ProjectionSearch(feats, loc.data, frames, loc.camera.K,
+                                      (loc.camera.width, loc.camera.height),
+                                      threads=loc.config.threads)
+            self._search_cache = (key, search)
+            return search
+        search = copy.copy(cached[1])  # the query side replaced (ProjectionSearch.__init__)
+        search.query, search.table = feats, feats.band_table
+        return search
 
     def _accepted(self, att: _Attempt) -> bool:
         return (att.n_inliers >= self.config.min_inliers
