@@ -284,3 +284,76 @@ def test_track_errors(tmp_path, map_s10):
     res = CliRunner().invoke(cli, ["track", str(tmp_path), "--map", str(map_s10), "-o",
                                    str(tmp_path / "o"), "-q"])
     assert res.exit_code == 2 and "not a reloc track output" in res.output
+
+
+# ------------------------------------------------------------------ the service session
+
+
+def test_service_track_session(fr1_dir, map_s10):
+    """POST /v1/track/{session}: one frame per request, the answers of a local Tracker;
+    sessions are independent, end with DELETE and expire when idle."""
+    pytest.importorskip("httpx", reason="pip install -e '.[test]' (the serve extra)")
+    import time
+
+    from starlette.testclient import TestClient
+
+    from reloc.io.images import read_gray
+    from reloc.localization.localize import QueryInput, load_localizer
+    from reloc.localization.tracker import Tracker
+    from reloc.service.app import ServeConfig, Service, create_app
+
+    frames = _fr1_list(fr1_dir)[:8]
+    tracker = Tracker(load_localizer(map_s10))
+    ref = [tracker.track(QueryInput(read_gray(p), name=p.name, timestamp_s=st))
+           for st, p in frames]
+    service = Service(lambda: load_localizer(map_s10), map_s10,
+                      ServeConfig(processes=False, workers=1))
+    app = create_app(service)
+
+    def post(client, session, i, **params):
+        st, p = frames[i]
+        return client.post(f"/v1/track/{session}", content=p.read_bytes(),
+                           headers={"Content-Type": "image/png"},
+                           params={"timestamp": repr(st), "name": p.name, **params})
+
+    with TestClient(app) as client:
+        deadline = time.monotonic() + 60
+        while client.get("/v1/health").status_code != 200:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        got = [post(client, "cam-1", i).json() for i in range(len(frames))]
+        assert [g["status"] for g in got] == [r.status for r in ref]
+        assert got[0]["status"] == "relocalized" and got[-1]["status"] == "tracked"
+        for g, r in zip(got, ref, strict=True):
+            assert g["session"] == "cam-1" and g["timestamp"] == pytest.approx(r.timestamp_s)
+            np.testing.assert_allclose(g["t_world_cam"], r.t_world_cam, atol=1e-9)
+        assert post(client, "cam-2", 5).json()["status"] == "relocalized"  # its own motion
+        assert post(client, "cam-1", 7).json()["status"] == "tracked"
+        r = post(client, "cam-1", 7, top_k="3")
+        assert r.status_code == 422 and r.json()["where"] == "top_k"
+        r = post(client, "bad id!", 0)
+        assert r.status_code == 422 and r.json()["where"] == "session"
+        assert client.delete("/v1/track/cam-1").status_code == 200
+        assert client.delete("/v1/track/cam-1").status_code == 404
+        assert post(client, "cam-1", 7).json()["status"] == "relocalized"  # a new session
+        assert "/v1/track/{session}" in client.get("/openapi.json").json()["paths"]
+
+
+def test_track_sessions_expire_and_are_bounded(map_s10):
+    from reloc.localization.localize import load_localizer
+    from reloc.service.handler import HTTPError
+    from reloc.service.track import TrackSessions
+
+    now = [0.0]
+    loc = load_localizer(map_s10)
+    sessions = TrackSessions(lambda: loc, ttl_s=10.0, max_sessions=2, clock=lambda: now[0])
+    a = sessions.get("a")
+    now[0] = 5.0
+    sessions.get("b")
+    assert sessions.get("a") is a and len(sessions) == 2
+    with pytest.raises(HTTPError) as err:
+        sessions.get("c")
+    assert err.value.status == 503
+    now[0] = 15.5  # b idle 10.5 s, a 10.5 s too
+    assert sorted(sessions.expire()) == ["a", "b"] and len(sessions) == 0
+    assert sessions.get("a") is not a  # a new session: its next frame is relocalized

@@ -80,6 +80,7 @@ class Service:
         from reloc.service.pool import ProcessPool, ThreadPool
 
         self.config = config
+        self.load = load  # (also for tracking sessions: reloc.service.track)
         self.map_path = Path(map_path)
         self._lock = threading.Lock()
         self.admitted = 0  # running or waiting
@@ -317,6 +318,8 @@ def create_app(service: Service) -> Any:
     localize.__annotations__["request"] = Request
     app.post(f"{API_PREFIX}/localize", openapi_extra=_LOCALIZE_DOC,
              summary="localize one image: the JSON of reloc query --json")(localize)
+    from reloc.service.track import add_track_routes  # POST/DELETE /v1/track/{session}
+    add_track_routes(app, service, _parse_request, _split_fields, error_response, not_ready)
 
     return _guard(app, service.config.token)
 
