@@ -357,3 +357,37 @@ def test_track_sessions_expire_and_are_bounded(map_s10):
     now[0] = 15.5  # b idle 10.5 s, a 10.5 s too
     assert sorted(sessions.expire()) == ["a", "b"] and len(sessions) == 0
     assert sessions.get("a") is not a  # a new session: its next frame is relocalized
+
+
+def test_projection_search_parts_equal_the_whole(fr1_dir, map_s10):
+    """The tracker combines per-frame searches (``concatenate``) and searches a subset of
+    the points first: the same matches as one search over the frames / over those points."""
+    from reloc.core.geometry import cam_from_world
+    from reloc.io.images import read_gray
+    from reloc.localization.localize import load_localizer
+    from reloc.localization.localmap import ProjectionSearch
+
+    loc = load_localizer(map_s10)
+    data, cam = loc.data, loc.camera
+    _, path = _fr1_list(fr1_dir)[1]
+    feats = loc.extract(read_gray(path))
+    R, t = cam_from_world(data.frames.t_world_cam[0])
+    frames = np.array([0, 1, 2])
+    size = (cam.width, cam.height)
+    whole = ProjectionSearch(feats, data, frames, cam.K, size)
+    parts = [ProjectionSearch(feats, data, np.array([f]), cam.K, size) for f in frames]
+    other = loc.extract(read_gray(_fr1_list(fr1_dir)[2][1]))
+    combined = ProjectionSearch.concatenate(
+        [ProjectionSearch(other, data, np.array([f]), cam.K, size) for f in frames], feats)
+
+    def key(m):
+        return sorted(map(tuple, m.tolist()))
+
+    ref = whole.search(R, t, radius_px=15.0)
+    assert len(ref) > 100
+    assert key(combined.search(R, t, radius_px=15.0)) == key(ref)
+    assert key(ProjectionSearch.concatenate(parts, feats).search(R, t, radius_px=15.0)) == \
+        key(ref)
+    keep = np.isin(whole.rows, ref[::2, 1])
+    sub = whole.subset(keep).search(R, t, radius_px=15.0)
+    assert set(sub[:, 1]) <= set(whole.rows[keep]) and len(sub) >= 0.5 * keep.sum()

@@ -24,6 +24,7 @@ A PnP pose from one candidate view is checked against the mapped views near it:
 
 from __future__ import annotations
 
+import copy
 import functools
 from dataclasses import dataclass
 
@@ -155,6 +156,34 @@ class ProjectionSearch:
         self.descriptors = np.ascontiguousarray(feats.descriptors[self.rows])
         self.descriptors64 = self.descriptors.view(np.uint64)  # (M, 4) for the kernel
         self.table = query.band_table
+
+    def for_query(self, query: QueryFeatures) -> ProjectionSearch:
+        """The same map side searched for another query's features (a stream's next
+        frame: the points are gathered once)."""
+        other = copy.copy(self)
+        other.query, other.table = query, query.band_table
+        return other
+
+    @classmethod
+    def concatenate(cls, parts: list[ProjectionSearch], query: QueryFeatures
+                    ) -> ProjectionSearch:
+        """One search over the points of ``parts`` (searches of one map, e.g. one frame
+        each, gathered once and combined per query) for ``query``'s features."""
+        other = parts[0].for_query(query)
+        for name in cls._POINT_ARRAYS:
+            setattr(other, name, np.concatenate([getattr(p, name) for p in parts]))
+        other.descriptors64 = other.descriptors.view(np.uint64)
+        return other
+
+    _POINT_ARRAYS = ("rows", "X", "dir_m", "log_depth_m", "level_m", "angle_m", "descriptors")
+
+    def subset(self, keep: np.ndarray) -> ProjectionSearch:
+        """This search over the points ``keep`` (a mask or indices into ``rows``) only."""
+        other = copy.copy(self)
+        for name in self._POINT_ARRAYS:
+            setattr(other, name, np.ascontiguousarray(getattr(self, name)[keep]))
+        other.descriptors64 = other.descriptors.view(np.uint64)
+        return other
 
     def project(self, R_cam_world: np.ndarray, t_cam_world: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -6,8 +6,10 @@ localization-only mode): ``Tracker.track`` takes one frame at a time.
                scaled by the time since the last frame.
 3. track       the 3D points of the mapped views near the predicted pose and near the last
                pose are projected into the frame (``localmap.ProjectionSearch``), matched,
-               and the pose refined as the local-map verification does it: search, keep per
-               keypoint the best-reprojecting point, robust refinement, narrower search,
+               and the pose refined as the local-map verification does it: search (first
+               the points that were inliers of the last frame, ORB-SLAM's motion-model
+               step; all of them, twice as wide, if too few match), keep per keypoint the
+               best-reprojecting point, robust refinement, narrower search of all points,
                refinement. Accepted with ``min_inliers`` distinct inlier keypoints and a
                camera-centre standard deviation within ``max_position_std_m``. If that
                fails, once more from the last pose (zero velocity).
@@ -20,7 +22,6 @@ are relocalized until one succeeds ("relocalized"), then tracking resumes ("trac
 
 from __future__ import annotations
 
-import copy
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,6 +49,7 @@ STATUS_RELOCALIZED = "relocalized"
 STATUS_LOST = "lost"
 STATUSES = (STATUS_TRACKED, STATUS_RELOCALIZED, STATUS_LOST)
 TRACK_STAGES = ("extract", "track", "relocalize")  # the keys of TrackedFrame.timings_ms
+FRAME_CACHE = 64  # mapped frames whose points the tracker keeps gathered
 
 
 @dataclass(frozen=True)
@@ -176,6 +178,7 @@ class Tracker:
             raise TypeError("Tracker needs a Localizer of one map (not a map set)")
         self.localizer = localizer
         self.config = config or TrackConfig()
+        self._frame_searches: dict[int, ProjectionSearch] = {}  # map side per mapped frame
         self.reset()
 
     def reset(self) -> None:
@@ -185,7 +188,7 @@ class Tracker:
         self._last_s: float | None = None
         self._dt_s: float | None = None  # time between _prev and _last
         self._anchor = 0  # the mapped frame with most inliers in the last posed frame
-        self._search_cache: tuple[tuple[int, ...], ProjectionSearch] | None = None
+        self._last_rows: np.ndarray | None = None  # map rows of the last frame's inliers
 
     @property
     def is_tracking(self) -> bool:
@@ -239,6 +242,7 @@ class Tracker:
                 R, t = att.refined.R_cam_world, att.refined.t_cam_world
                 self._advance(_as_matrix(R, t), query.timestamp_s, consecutive=True)
                 self._anchor = self._most_inliers_frame(att)
+                self._last_rows = np.unique(att.pairs[att.refined.inliers, 1])
                 return TrackedFrame(STATUS_TRACKED, "", **base,
                                     t_world_cam=cam_from_world_to_tum(R, t),
                                     position_cov_m2=att.cov, n_inliers=att.n_inliers,
@@ -279,6 +283,8 @@ class Tracker:
         self._advance(_as_matrix(R, t), query.timestamp_s, consecutive=False)
         if res.best_frame is not None:
             self._anchor = int(res.best_frame)
+        if res.inlier_pairs is not None:
+            self._last_rows = np.unique(res.inlier_pairs[:, 1])
         return TrackedFrame(STATUS_RELOCALIZED, "", **base, t_world_cam=res.t_world_cam,
                             position_cov_m2=cov, n_inliers=res.n_inliers,
                             n_local_frames=res.n_local_frames)
@@ -314,12 +320,16 @@ class Tracker:
         sigma = data.orb_config.scale_factor ** feats.octave.astype(np.float64)
         chi2 = float(loc.config.pnp_ransac_px) ** 2
         search = self._projection_search(feats, frames)
+        first = search  # the first window: the last frame's inlier points (ORB-SLAM's
+        if self._last_rows is not None and len(self._last_rows) >= cfg.min_search_matches:
+            first = search.subset(np.isin(search.rows, self._last_rows))  # motion model)
         pairs = np.zeros((0, 3), np.int64)
         inl = np.zeros(0, bool)
         ref = None
         for i, radius in enumerate(cfg.search_radii_px):
-            found = search.search(R, t, radius_px=radius, max_distance=loc.config.max_distance)
-            if i == 0 and len(found) < cfg.min_search_matches:
+            found = (first if i == 0 else search).search(R, t, radius_px=radius,
+                                                         max_distance=loc.config.max_distance)
+            if i == 0 and len(found) < cfg.min_search_matches:  # all points, twice as wide
                 found = search.search(R, t, radius_px=2 * radius,
                                       max_distance=loc.config.max_distance)
             pairs = localmap.best_reprojecting(np.concatenate([pairs[inl], found]), feats,
@@ -339,20 +349,21 @@ class Tracker:
         return _Attempt(ref, pairs, frames, position_cov_m2(ref))
 
     def _projection_search(self, feats: QueryFeatures, frames: np.ndarray) -> ProjectionSearch:
-        """A ``ProjectionSearch`` of ``frames`` for this frame's features; the map side (the
-        points of the frames, gathered once) is reused while the frames stay the same."""
-        key = tuple(int(f) for f in frames)
-        cached = self._search_cache
-        if cached is None or cached[0] != key:
-            loc = self.localizer
-            search = ProjectionSearch(feats, loc.data, frames, loc.camera.K,
-                                      (loc.camera.width, loc.camera.height),
-                                      threads=loc.config.threads)
-            self._search_cache = (key, search)
-            return search
-        search = copy.copy(cached[1])  # the query side replaced (ProjectionSearch.__init__)
-        search.query, search.table = feats, feats.band_table
-        return search
+        """A ``ProjectionSearch`` of ``frames`` for this frame's features, combined from the
+        map side of each frame (its points, gathered once and kept while it is used)."""
+        loc, cache = self.localizer, self._frame_searches
+        parts = []
+        for f in (int(f) for f in frames):
+            part = cache.pop(f, None)
+            if part is None:
+                part = ProjectionSearch(feats, loc.data, np.array([f]), loc.camera.K,
+                                        (loc.camera.width, loc.camera.height),
+                                        threads=loc.config.threads)
+            cache[f] = part  # (most recently used last)
+            parts.append(part)
+        while len(cache) > FRAME_CACHE:
+            cache.pop(next(iter(cache)))
+        return ProjectionSearch.concatenate(parts, feats)
 
     def _accepted(self, att: _Attempt) -> bool:
         return (att.n_inliers >= self.config.min_inliers
