@@ -8,7 +8,9 @@ of every 10th frame (``--stride 10``) is built, then:
    in turn is tracked by ``reloc.Tracker`` and, right after, relocalized from scratch by
    ``Localizer.localize`` (the same image; the tracker never sees that answer), so the two
    medians share the machine's drift frame by frame. Ratio = median tracked-frame time /
-   median relocalization time (the target is <= 0.4). Image reading is outside both.
+   median relocalization time (the target is <= 0.4); beside it the ORB extraction alone
+   (the map's settings, as both paths extract) as a share of the relocalization time, and
+   the relocalization's stages. Image reading is outside both.
 2. two cores (a new process on CPUs 0-1, default settings): ``reloc track SEQ --map MAP``
    (its ``summary.json``: frames per second over the frame loop, image reading and the
    output included; ATE, frames posed), and beside it a relocalization-only loop in
@@ -86,6 +88,8 @@ def one_core(seq: Path, map_path: Path) -> dict:
     tracker = Tracker(loc)
     track_ms: dict[str, list[float]] = {"tracked": [], "relocalized": [], "lost": []}
     reloc_ms: list[float] = []
+    extract_ms: list[float] = []  # of the tracked frames (the map's ORB settings)
+    reloc_stages: dict[str, list[float]] = {}
     records = []
     n_reloc_ok = 0
     for f in frames:
@@ -94,9 +98,14 @@ def one_core(seq: Path, map_path: Path) -> dict:
         t0 = time.perf_counter()
         out = tracker.track(q)
         track_ms[out.status].append((time.perf_counter() - t0) * 1e3)
+        if out.status == "tracked":
+            extract_ms.append(out.timings_ms["extract"])
         t0 = time.perf_counter()
-        n_reloc_ok += loc.localize(QueryInput(f.image)).localized
+        res = loc.localize(QueryInput(f.image))
         reloc_ms.append((time.perf_counter() - t0) * 1e3)
+        n_reloc_ok += res.localized
+        for k, v in res.timings_ms.items():
+            reloc_stages.setdefault(k, []).append(v)
         records.append({"status": out.status, "timestamp_s": out.timestamp_s,
                         "t_world_cam": out.t_world_cam, "gt_t_world_cam": f.gt_t_world_cam,
                         "total_ms": out.timings_ms["total"]})
@@ -111,11 +120,14 @@ def one_core(seq: Path, map_path: Path) -> dict:
         "ate_rmse_m": s["ate_m"]["rmse"] if s.get("ate_m") else None,
         "rpe_trans_rmse_m": s["rpe_trans_m"]["rmse"] if s.get("rpe_trans_m") else None,
         "n_off_10cm_10deg": s.get("n_off_10cm_10deg"),
-        "tracked_ms": {"median": tracked, "p95": percentile(track_ms["tracked"], 95)},
+        "tracked_ms": {"median": tracked, "p95": percentile(track_ms["tracked"], 95),
+                       "extract_median": median(extract_ms)},
         "relocalized_frames_ms": (median(track_ms["relocalized"])
                                   if track_ms["relocalized"] else None),
         "relocalization_ms": {"median": reloc, "p95": percentile(reloc_ms, 95),
-                              "n": len(reloc_ms), "n_localized": n_reloc_ok},
+                              "n": len(reloc_ms), "n_localized": n_reloc_ok,
+                              "stages_median": {k: median(v) for k, v in reloc_stages.items()}},
+        "extract_share_of_relocalization": median(extract_ms) / reloc,
         "ratio": tracked / reloc,
     }
 
@@ -170,6 +182,7 @@ def main() -> None:
                      "ATE cm": None if a["ate_rmse_m"] is None else 100 * a["ate_rmse_m"],
                      "off >10cm/10deg": a["n_off_10cm_10deg"],
                      "tracked ms": a["tracked_ms"]["median"],
+                     "of which extract": a["tracked_ms"]["extract_median"],
                      "reloc ms": a["relocalization_ms"]["median"], "ratio": a["ratio"],
                      "track fps (2 cores)": b["track_frames_per_s"],
                      "reloc-only fps (2 cores)": b["relocalization_only_frames_per_s"],
