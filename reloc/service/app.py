@@ -82,6 +82,7 @@ class Service:
         from reloc.service.pool import ProcessPool, ThreadPool
 
         self.config = config
+        self.load = load  # (also for tracking sessions: reloc.service.track)
         self.map_path = Path(map_path)
         self._lock = threading.Lock()
         self.admitted = 0  # running or waiting
@@ -359,6 +360,8 @@ def create_app(service: Service, routers: Iterable[Any] = ()) -> Any:
                                          400, 413, 415, 422, 503, 504,
                                          ok_description="localized, or no match (the "
                                                         "reason in 'reason')"))(localize)
+    from reloc.service.track import add_track_routes  # POST/DELETE /v1/track/{session}
+    add_track_routes(app, service, _parse_request, _split_fields, error_response, not_ready)
     for router in routers:
         app.include_router(router)
 
