@@ -86,6 +86,8 @@ class BuildReport:
     # peak resident memory in bytes: "client" (this process), "workers" (Dask worker
     # address -> bytes; empty without a scheduler)
     peak_rss_bytes: dict[str, Any] = field(default_factory=dict)
+    # ``reloc.build.posecheck.PoseCheck.to_dict`` of the recordings added (empty: not run)
+    pose_check: dict[str, Any] = field(default_factory=dict)
 
 
 def frame_spec(frame: Frame) -> FrameSpec:
@@ -444,6 +446,7 @@ def build_map(
     append_to: str | Path | None = None,
     scheduler: Any = None,
     send_images: bool = False,
+    pose_check: str = "refuse",
 ) -> BuildReport:
     """Build a map of ``sequence_dir`` (one folder or a list: one recording each) and
     write it atomically to ``output``.
@@ -465,8 +468,13 @@ def build_map(
     connect``: an address, ``local:N`` or a Client; ``jobs`` is then ignored), the
     workers reading the images from the same paths, or, with ``send_images``, getting
     their bytes from this process. progress: optional wrapper of the frame iterator.
+    pose_check: check that the added recordings' poses, camera and depths agree
+    (``reloc.build.posecheck``) and "refuse" to write a map that fails
+    (``PoseCheckError``), or "warn" (log it and write), or "off".
     Returns a ``BuildReport``; raises a ``RelocError`` before writing anything.
     """
+    if pose_check not in POSE_CHECK_MODES:
+        raise ValueError(f"pose_check must be one of {POSE_CHECK_MODES}")
     t0 = time.perf_counter()
     roots = [Path(p) for p in (sequence_dir if isinstance(sequence_dir, (list, tuple))
                                else [sequence_dir])]
@@ -553,6 +561,8 @@ def build_map(
         data = _assemble(old, recs, spool, orb, max_dt_s, holdout_every, holdout_offset,
                          jobs, selection)
         features = data.features
+        check = _check_poses(data, old, recs, target, pose_check)
+        t_check = time.perf_counter()
         if index is None:
             from reloc.retrieval.index import DEFAULT_INDEX as index
         if index != "none":
@@ -584,14 +594,45 @@ def build_map(
         camera=", ".join(dict.fromkeys(r.camera.name for r in recs)), orb=orb.name,
         index_kind=data.index_kind or "none",
         timings_s={"read": t_read - t0, "extract": t_extract - t_read,
-                   "index": t_index - t_extract, "write": t_end - t_index},
+                   "pose_check": t_check - t_extract, "index": t_index - t_check,
+                   "write": t_end - t_index},
         recordings=[_recording_report(r) for r in recs],
         n_recordings_kept=0 if old is None else len(old.recordings),
         peak_rss_bytes={"client": _peak_rss_bytes(), "workers": worker_peaks},
+        pose_check={} if check is None else check.to_dict(),
     )
     logger.info("built %s: %d frames mapped, %d held out in %.1f s", target, report.n_mapped,
                 report.n_heldout, report.seconds)
     return report
+
+
+POSE_CHECK_MODES = ("refuse", "warn", "off")
+
+
+def _check_poses(data: MapData, old: MapData | None, recs: list[_Recorded], target: Path,
+                 mode: str) -> Any:
+    """The pose check of the recordings a build adds (None when ``mode`` is "off"),
+    stored in the map's build information; raises ``PoseCheckError`` when one fails
+    and ``mode`` is "refuse"."""
+    if mode == "off":
+        return None
+    from reloc.build.posecheck import check_poses
+
+    first = 0 if old is None else len(old.recordings)
+    check = check_poses(data, recordings=list(range(first, len(data.recordings))))
+    info = data.build["appended"][-1] if old is not None else data.build
+    info["pose_check"] = check.to_dict()
+    if check.passed:
+        return check
+    bad = check.failures()[0]
+    rec = recs[bad.index - first]
+    poses = rec.seq.poses_source
+    where = poses.get("path") if poses.get("kind") == "file" else rec.seq.root
+    if mode == "refuse":
+        check.raise_if_failed(where=where, hint=f"{target} not written; fix the input, or "
+                              "pass --ignore-pose-check to write it anyway")
+    logger.warning("%s: %s (written anyway)", where, check.message())
+    return check
 
 
 def _peak_rss_bytes() -> int:

@@ -67,3 +67,8 @@ class EvaluationError(RelocError):
 
 class SchedulerError(RelocError):
     """A Dask scheduler cannot be used: dask missing, unreachable, or a worker lost."""
+
+
+class PoseCheckError(MapError):
+    """A map's poses, camera and depths do not agree: matched features between its frames
+    do not reproject (``reloc.build.posecheck``); the message names the likely cause."""
