@@ -152,11 +152,15 @@ def config_from_options(retrieval, **settings):
 @click.option("--shards", is_flag=True,
               help="One map per SEQUENCE_DIR (NAME.h5) into the folder -o, a map set.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing map.")
+@click.option("--ignore-pose-check", is_flag=True,
+              help="Write the map even when its pose check fails (features matched between "
+              "neighbouring frames do not reproject through the poses and depths); the "
+              "result is printed and stored in the map.")
 @verbosity_options
 def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, features, levels,
                   scale_factor, fast_threshold, detector, min_fast_threshold, holdout_every,
                   holdout_offset, range_text, stride, max_dt, index_kind, jobs, scheduler,
-                  send_images, shards, overwrite):
+                  send_images, shards, overwrite, ignore_pose_check):
     """Build a map of SEQUENCE_DIR... (TUM RGB-D, 7-Scenes or ScanNet folders, one
     recording each, in one world frame) into one HDF5 file, or with --shards one file
     each into a folder."""
@@ -204,7 +208,8 @@ def build_map_cmd(sequence_dirs, output, poses_files, append_to, camera, feature
     common = dict(camera=camera, holdout_every=holdout_every or 0,
                   holdout_offset=holdout_offset, range_s=range_s, stride=stride,
                   max_dt_s=max_dt, overwrite=overwrite, jobs=jobs,
-                  index=index_kind, scheduler=scheduler, send_images=send_images)
+                  index=index_kind, scheduler=scheduler, send_images=send_images,
+                  pose_check="warn" if ignore_pose_check else "refuse")
     with progress_bar(not _quiet(), desc="build-map") as wrap:
         if shards:
             reports = build_shards(list(sequence_dirs), output, orb=orb, progress=wrap,
@@ -239,6 +244,8 @@ def _print_build_report(report) -> None:
     click.echo(f"features     {report.mean_features:.0f} per frame "
                f"({report.mean_features_with_depth:.0f} with depth), {report.orb}")
     click.echo(f"camera       {report.camera}; index {report.index_kind}")
+    if report.pose_check:
+        click.echo(f"poses        {_pose_check_text(report.pose_check)}")
     click.echo(f"size         {human_bytes(report.size_bytes)}")
     click.echo(f"time         {report.seconds:.1f} s")
     peaks = report.peak_rss_bytes
@@ -254,6 +261,22 @@ _SKIP_WORDS = {"invalid_pose": "with a pose of -inf/NaN",
                "no_pose_trajectory_gap": "without a pose: in a gap between its samples"}
 
 
+def _pose_check_text(check: dict) -> str:
+    """One line of a ``PoseCheck.to_dict``."""
+    parts = []
+    for rc in check["recordings"]:
+        if rc["passed"] is None:
+            parts.append(f"{rc['recording']}: not checked ({rc['n_pairs']} frame pairs "
+                         "matched, too few)")
+        elif rc["passed"]:
+            parts.append(f"{rc['recording']}: consistent, median reprojection "
+                         f"{rc['median_px']:.1f} px ({rc['n_pairs']} frame pairs)")
+        else:
+            parts.append(f"{rc['recording']}: FAILED, median reprojection "
+                         f"{rc['median_px']:.1f} px, likely cause {rc['cause']}")
+    return "; ".join(parts)
+
+
 def _poses_text(poses: dict) -> str:
     if poses.get("kind") == "file":
         return f"from {poses.get('path')} ({poses.get('n_samples')} samples)"
@@ -266,16 +289,29 @@ def _poses_text(poses: dict) -> str:
 @cli.command("info")
 @click.argument("map_path", metavar="MAP.h5|MAPSET", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--check", "check", is_flag=True,
+              help="Also check that the poses, camera and depths agree (features matched "
+              "between neighbouring frames reproject; as build-map does); exit 2 with the "
+              "likely cause when they do not.")
 @verbosity_options
-def info_cmd(map_path, as_json):
+def info_cmd(map_path, as_json, check):
     """Describe a map file, or a map set (a folder of maps or a NAME.mapset.json)."""
-    from reloc.localization.mapset import is_map_set, set_summary
+    from reloc.localization.mapset import is_map_set, set_summary, shard_paths
     from reloc.mapfile.mapdb import map_summary
 
+    checks = []
+    if check:
+        from reloc.build.posecheck import check_map
+
+        paths = shard_paths(map_path) if is_map_set(map_path) else [map_path]
+        checks = [(p, check_map(p)) for p in paths]
     if is_map_set(map_path):
         s = set_summary(map_path)
+        if checks:
+            s["pose_check"] = {str(p): c.to_dict() for p, c in checks}
         if as_json:
             click.echo(json.dumps(s, indent=2))
+            _raise_failed(checks)
             return
         click.echo(f"map set        {s['path']}: {s['n_shards']} shards, {s['n_frames']} "
                    f"mapped frames, {s['n_heldout']} held out, {s['n_features']} features, "
@@ -283,12 +319,29 @@ def info_cmd(map_path, as_json):
         for sh in s["shards"]:
             click.echo("")
             _print_map_summary(sh)
+        _print_checks(checks)
         return
     s = map_summary(map_path)
+    if checks:
+        s["pose_check"] = checks[0][1].to_dict()
     if as_json:
         click.echo(json.dumps(s, indent=2))
+        _raise_failed(checks)
         return
     _print_map_summary(s)
+    _print_checks(checks)
+
+
+def _print_checks(checks: list) -> None:
+    for path, c in checks:
+        where = f"{path}: " if len(checks) > 1 else ""
+        click.echo(f"pose check     {where}{_pose_check_text(c.to_dict())} ({c.seconds:.2f} s)")
+    _raise_failed(checks)
+
+
+def _raise_failed(checks: list) -> None:
+    for path, c in checks:
+        c.raise_if_failed(where=path)
 
 
 def _print_map_summary(s: dict) -> None:
@@ -316,6 +369,9 @@ def _print_map_summary(s: dict) -> None:
     if canonical_index_kind(kind) != kind:
         kind = f"{canonical_index_kind(kind)} (stored as {kind!r} by an earlier reloc)"
     click.echo(f"index          {kind}")
+    built = s["build"].get("pose_check") if isinstance(s.get("build"), dict) else None
+    if built:
+        click.echo(f"poses at build {_pose_check_text(built)}")
     click.echo(f"file size      {human_bytes(s['size_bytes'])}")
 
 

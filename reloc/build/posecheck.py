@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,16 +34,17 @@ from reloc.mapfile.mapdb import MapData
 
 logger = logging.getLogger(__name__)
 
-# Thresholds, from the shared recordings (all mapped frames, default ORB, 16 pairs;
-# ``tests/test_posecheck.py`` rebuilds the small cases). Correct maps: fr1_xyz 1.1 px,
-# fr3_teddy 0.9 px, 7-Scenes redkitchen seq-01 2.9 px (depth not registered to colour),
-# synthetic 0.3 px. Planted mistakes on fr1_xyz: w-x-y-z quaternions 140 px, inverted
-# poses 25 px, depth x5 14 px, depth x0.2 21 px, focal x1.25 11 px (see the CHANGELOG /
-# docs/map-format.md for the table). 6 px keeps a factor ~2 from the worst correct map
-# and from the mildest mistake.
-PASS_MEDIAN_PX = 6.0
-# An alternative names the cause when it passes and is at least this many times better
-FIX_GAIN = 2.0
+# Thresholds, chosen on the shared recordings (default ORB, 16 pairs; medians of the
+# pooled errors, measured 2026-12-18). Correct maps: fr1_xyz 2.6 px (all frames), 2.9
+# (0-4 s), 3.8 (--stride 10); fr3_teddy 3.1, 3.2 (0-3 s); 7-Scenes redkitchen seq-01 2.7,
+# 3.5 (0-5 s; its depth is not registered to colour), synthetic 0.8. Mistakes planted on
+# them: w-x-y-z quaternions 36-87 px, inverted poses 30-54, depth x5 12-39, depth x0.2
+# 55-185, focal x1.25 9-15. A pass needs a median <= 10 px (2.6x the worst correct map,
+# 3x below the pose mistakes) and no alternative that explains the matches 2x better:
+# on correct maps every alternative is 2.2-10x *worse*, while a depth-unit mistake on a
+# short recording (12 px at 0-4 s of fr1) re-scores to 2.9 px.
+PASS_MEDIAN_PX = 10.0
+FIX_GAIN = 2.0  # an alternative explains the matches: it passes and is this much better
 MAX_PAIRS = 16  # frame pairs matched per recording (the check's cost: ~2 ms a pair)
 MIN_PAIRS = 3  # fewer usable pairs: the recording cannot be checked (not a failure)
 MIN_MATCHES = 20  # a pair with fewer depth-backed matches is not used
@@ -61,13 +63,13 @@ UNIT_FACTORS = (0.2, 5.0, 0.1, 10.0, 1e-3, 1e3, 2e-4, 5e3)
 DEPTH_FACTORS = np.geomspace(1e-3, 1e3, 121)  # re-scored depth scales (x1.12 a step)
 FOCAL_FACTORS = np.geomspace(1 / 3, 3.0, 41)  # re-scored focal lengths (x1.06 a step)
 
-CAUSES = {
-    "quat_wxyz": "quaternion order: the poses hold w-x-y-z quaternions where x-y-z-w "
-                 "(TUM: qx qy qz qw) is expected",
-    "inverted": "poses inverted: they are world-to-camera where camera-to-world (TUM) "
+CAUSES = {  # the likely cause of a failure, by the alternative that explains it
+    "quat_wxyz": "quaternion order -- w-x-y-z given where x-y-z-w (TUM: qx qy qz qw) "
+                 "is expected",
+    "inverted": "poses inverted -- world-to-camera given where camera-to-world (TUM) "
                 "is expected",
-    "quat_wxyz_inverted": "quaternion order and poses inverted: w-x-y-z quaternions of "
-                          "world-to-camera poses where x-y-z-w camera-to-world is expected",
+    "quat_wxyz_inverted": "quaternion order and poses inverted -- w-x-y-z world-to-camera "
+                          "given where x-y-z-w camera-to-world is expected",
     "depth_scale": "depth units",
     "focal": "the camera (intrinsics)",
     "unknown": "the poses and the camera do not agree",
@@ -109,26 +111,29 @@ class RecordingCheck:
     alternatives_px: dict[str, float] = field(default_factory=dict)
 
     def message(self) -> str:
-        """One line: what is wrong and the likely cause (empty when it passed)."""
+        """One line: the likely cause and the evidence (empty when it passed)."""
         if self.passed is not False:
             return ""
-        head = (f"recording {self.recording}: median reprojection error {self.median_px:.1f} "
-                f"px between matched frames (a correct map gives <= {PASS_MEDIAN_PX:g} px; "
-                f"{self.n_errors} reprojections, {self.n_pairs} frame pairs); likely cause: ")
-        if self.cause == "unknown":
-            return (head + f"{CAUSES['unknown']} (no single fix -- quaternion order, inverted "
-                    "poses, depth scale, focal length -- brings it under "
-                    f"{PASS_MEDIAN_PX:g} px)")
-        if self.cause == "depth_scale":
-            return (head + f"depth units: the depths are x{1 / self.factor:.3g} of what the "
-                    f"poses need (re-scored x{self.factor:.3g}: {self.fixed_px:.1f} px); a "
-                    f"depth scale of {self.depth_scale / self.factor:.4g} instead of "
-                    f"{self.depth_scale:g} would fit (or the poses' translations are in "
-                    "other units)")
-        if self.cause == "focal":
-            return (head + f"{CAUSES['focal']}: a focal length x{self.factor:.3g} would fit "
-                    f"(re-scored: {self.fixed_px:.1f} px)")
-        return head + f"{CAUSES[self.cause]} (re-scored so: {self.fixed_px:.1f} px)"
+        f = self.factor
+        cause, fixed = {
+            "quat_wxyz": (CAUSES["quat_wxyz"], "with the quaternions read as w-x-y-z"),
+            "inverted": (CAUSES["inverted"], "with the poses inverted"),
+            "quat_wxyz_inverted": (CAUSES["quat_wxyz_inverted"], "with both undone"),
+            "depth_scale": (f"{CAUSES['depth_scale']}: the depths are "
+                            + (f"{1 / f:.3g}x too large" if f < 1 else f"{f:.3g}x too small")
+                            + f" for the poses (a depth scale of {self.depth_scale / f:.4g} "
+                            f"instead of {self.depth_scale:g} would fit, or the poses' "
+                            "translations are in other units)", f"with the depths x{f:.3g}"),
+            "focal": (f"{CAUSES['focal']}: a focal length x{f:.3g} would fit",
+                      f"with the focal length x{f:.3g}"),
+        }.get(self.cause, (CAUSES["unknown"], ""))
+        how = (f"{self.fixed_px:.1f} px {fixed}" if fixed else
+               "no single fix -- quaternion order, inverted poses, depth scale, focal "
+               f"length -- brings it under {PASS_MEDIAN_PX:g} px")
+        return (f"recording {self.recording}: likely cause: {cause}; features matched "
+                f"between neighbouring frames reproject with a median error of "
+                f"{self.median_px:.1f} px ({how}; a correct map: <= {PASS_MEDIAN_PX:g} px; "
+                f"{self.n_errors} reprojections of {self.n_pairs} frame pairs)")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -405,3 +410,10 @@ def _score_recording(index: int, name: str, camera: Camera, data: MapData,
 def _explains(alternative_px: float, median_px: float) -> bool:
     """An alternative explains the matches: it passes, and by ``FIX_GAIN`` better."""
     return alternative_px <= PASS_MEDIAN_PX and alternative_px * FIX_GAIN <= median_px
+
+
+def check_map(path: str | Path, max_pairs: int = MAX_PAIRS) -> PoseCheck:
+    """``check_poses`` of every recording of the map file ``path`` (``reloc info --check``)."""
+    from reloc.mapfile.mapdb import read_map
+
+    return check_poses(read_map(path, load_index=False), max_pairs=max_pairs)
