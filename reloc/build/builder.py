@@ -629,8 +629,8 @@ def _check_poses(data: MapData, old: MapData | None, recs: list[_Recorded], targ
     poses = rec.seq.poses_source
     where = poses.get("path") if poses.get("kind") == "file" else rec.seq.root
     if mode == "refuse":
-        check.raise_if_failed(where=where, hint=f"{target} not written; fix the input, or "
-                              "pass --ignore-pose-check to write it anyway")
+        check.raise_if_failed(where=where, hint="map not written; fix the input, or pass "
+                              "--ignore-pose-check to write it anyway")
     logger.warning("%s: %s (written anyway)", where, check.message())
     return check
 

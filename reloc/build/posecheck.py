@@ -72,7 +72,7 @@ CAUSES = {  # the likely cause of a failure, by the alternative that explains it
                           "given where x-y-z-w camera-to-world is expected",
     "depth_scale": "depth units",
     "focal": "the camera (intrinsics)",
-    "unknown": "the poses and the camera do not agree",
+    "unknown": "the poses and the camera (or the depths) do not agree",
 }
 
 
@@ -110,8 +110,9 @@ class RecordingCheck:
     depth_scale: float = float("nan")  # the recording camera's, for the message
     alternatives_px: dict[str, float] = field(default_factory=dict)
 
-    def message(self) -> str:
-        """One line: the likely cause and the evidence (empty when it passed)."""
+    def message(self, named: bool = True) -> str:
+        """One line: the likely cause and the evidence (empty when it passed); named:
+        starting with the recording's name."""
         if self.passed is not False:
             return ""
         f = self.factor
@@ -121,19 +122,19 @@ class RecordingCheck:
             "quat_wxyz_inverted": (CAUSES["quat_wxyz_inverted"], "with both undone"),
             "depth_scale": (f"{CAUSES['depth_scale']}: the depths are "
                             + (f"{1 / f:.3g}x too large" if f < 1 else f"{f:.3g}x too small")
-                            + f" for the poses (a depth scale of {self.depth_scale / f:.4g} "
-                            f"instead of {self.depth_scale:g} would fit, or the poses' "
-                            "translations are in other units)", f"with the depths x{f:.3g}"),
+                            + f" for the poses (depth scale {self.depth_scale / f:.4g}, not "
+                            f"{self.depth_scale:g}, would fit; or the poses are in other "
+                            "units)", f"with the depths x{f:.3g}"),
             "focal": (f"{CAUSES['focal']}: a focal length x{f:.3g} would fit",
                       f"with the focal length x{f:.3g}"),
         }.get(self.cause, (CAUSES["unknown"], ""))
         how = (f"{self.fixed_px:.1f} px {fixed}" if fixed else
-               "no single fix -- quaternion order, inverted poses, depth scale, focal "
-               f"length -- brings it under {PASS_MEDIAN_PX:g} px")
-        return (f"recording {self.recording}: likely cause: {cause}; features matched "
-                f"between neighbouring frames reproject with a median error of "
-                f"{self.median_px:.1f} px ({how}; a correct map: <= {PASS_MEDIAN_PX:g} px; "
-                f"{self.n_errors} reprojections of {self.n_pairs} frame pairs)")
+               "and no single fix (quaternion order, inverted poses, depth scale, focal "
+               "length) helps")
+        return ((f"recording {self.recording}: " if named else "")
+                + f"likely cause: {cause}; matched features of neighbouring frames "
+                f"reproject with a median error of {self.median_px:.1f} px, {how} (a "
+                f"correct map: <= {PASS_MEDIAN_PX:g} px; {self.n_pairs} frame pairs)")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -157,7 +158,8 @@ class PoseCheck:
         return [r for r in self.recordings if r.passed is False]
 
     def message(self) -> str:
-        return "; ".join(r.message() for r in self.failures())
+        named = len(self.recordings) > 1
+        return "; ".join(r.message(named) for r in self.failures())
 
     def raise_if_failed(self, where: object = None, hint: str | None = None) -> None:
         if not self.passed:
