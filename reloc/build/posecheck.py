@@ -1,7 +1,7 @@
 """A map that checks its own poses: do the poses, the camera and the depths agree?
 
 ORB features matched between neighbouring mapped frames of a recording are the
-evidence. A keypoint of frame A, back-projected with its depth (``points_cam``) and
+evidence. A keypoint of frame A, back-projected with its depth (as ``points_cam``) and
 moved through A's pose ``t_world_cam`` and B's inverse, must project (camera K) within
 a few pixels of its match in B, and the other way round. A bounded sample of frame
 pairs (``MAX_PAIRS``, each with a baseline of several centimetres or degrees where
@@ -35,17 +35,17 @@ from reloc.mapfile.mapdb import MapData
 logger = logging.getLogger(__name__)
 
 # Thresholds, chosen on the shared recordings (default ORB, 16 pairs; medians of the
-# pooled errors, measured 2026-12-18). Correct maps: fr1_xyz 2.6 px (all frames), 2.9
-# (0-4 s), 3.8 (--stride 10); fr3_teddy 3.1, 3.2 (0-3 s); 7-Scenes redkitchen seq-01 2.7,
+# pooled errors, measured 2026-12-18). Correct maps: fr1_xyz 2.6 px (all frames), 3.1
+# (0-3 s), 3.8 (--stride 10); fr3_teddy 3.1, 3.2 (0-3 s); 7-Scenes redkitchen seq-01 2.7,
 # 3.5 (0-5 s; its depth is not registered to colour), synthetic 0.8. Mistakes planted on
 # them: w-x-y-z quaternions 36-87 px, inverted poses 30-54, depth x5 12-39, depth x0.2
 # 55-185, focal x1.25 9-15. A pass needs a median <= 10 px (2.6x the worst correct map,
 # 3x below the pose mistakes) and no alternative that explains the matches 2x better:
 # on correct maps every alternative is 2.2-10x *worse*, while a depth-unit mistake on a
-# short recording (12 px at 0-4 s of fr1) re-scores to 2.9 px.
+# short recording (12.3 px at 0-3 s of fr1) re-scores to 3.1 px.
 PASS_MEDIAN_PX = 10.0
 FIX_GAIN = 2.0  # an alternative explains the matches: it passes and is this much better
-MAX_PAIRS = 16  # frame pairs matched per recording (the check's cost: ~2 ms a pair)
+MAX_PAIRS = 16  # frame pairs matched per recording (the check's cost: a few ms a pair)
 MIN_PAIRS = 3  # fewer usable pairs: the recording cannot be checked (not a failure)
 MIN_MATCHES = 20  # a pair with fewer depth-backed matches is not used
 # A partner of frame A: the first later frame at least this far away (camera centres,
@@ -275,7 +275,7 @@ def _quat_wxyz(p: np.ndarray) -> np.ndarray:
 
 
 _POSE_READINGS = {
-    "as_given": lambda p: pose_tum_to_matrix(p),
+    "as_given": pose_tum_to_matrix,
     "quat_wxyz": lambda p: pose_tum_to_matrix(_quat_wxyz(p)),
     "inverted": lambda p: np.linalg.inv(pose_tum_to_matrix(p)),
     "quat_wxyz_inverted": lambda p: np.linalg.inv(pose_tum_to_matrix(_quat_wxyz(p))),
