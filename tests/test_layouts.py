@@ -256,21 +256,26 @@ def test_seven_scenes_end_to_end(seven_dir, seven_map, tmp_path, capsys):
 
 
 def test_seven_scenes_planted_mistakes(seven_dir, tmp_path):
-    """The floors above fail for a wrong depth scale and for world-to-camera poses."""
+    """A wrong depth scale and world-to-camera poses: build-map refuses the map naming
+    the cause (the pose check); forced, the floors above fail for it."""
     yaml = tmp_path / "mm_as_tum.yaml"
     yaml.write_text("Camera.fx: 525.0\nCamera.fy: 525.0\nCamera.cx: 320.0\nCamera.cy: 240.0\n"
                     "DepthMapFactor: 5000.0\nDepth.invalid: 65535\nDepth.fx: 585.0\n"
                     "Depth.fy: 585.0\nDepth.cx: 320.0\nDepth.cy: 240.0\n")
-    assert run_cli("-q", "build-map", seven_dir, "-o", tmp_path / "scale.h5", "--camera",
-                   yaml, "--jobs", "2").exit_code == 0
+    scale = ["-q", "build-map", seven_dir, "-o", tmp_path / "scale.h5", "--camera", yaml,
+             "--jobs", "2"]
+    assert_one_line_error(run_cli(*scale), "depth units", "5x too small",
+                          "depth scale 1000, not 5000")
+    assert run_cli(*scale, "--ignore-pose-check").exit_code == 0
     s = _evaluate(seven_dir, tmp_path / "scale.h5", tmp_path)
     assert s["within"]["2cm_2deg"] < 0.5
     inverted = tmp_path / "inverted"
     shutil.copytree(seven_dir, inverted)
     for pose in inverted.glob("seq-*/frame-*.pose.txt"):
         _write_pose(pose, np.linalg.inv(np.loadtxt(pose)))
-    assert run_cli("-q", "build-map", inverted, "-o", tmp_path / "inv.h5",
-                   "--jobs", "2").exit_code == 0
+    inv = ["-q", "build-map", inverted, "-o", tmp_path / "inv.h5", "--jobs", "2"]
+    assert_one_line_error(run_cli(*inv), "poses inverted")
+    assert run_cli(*inv, "--ignore-pose-check").exit_code == 0
     s = _evaluate(inverted, tmp_path / "inv.h5", tmp_path)
     assert (s["within"]["5cm_5deg"] or 0.0) < 0.2
 
