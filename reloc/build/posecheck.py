@@ -39,10 +39,11 @@ logger = logging.getLogger(__name__)
 # (0-3 s), 3.8 (--stride 10); fr3_teddy 3.1, 3.2 (0-3 s); 7-Scenes redkitchen seq-01 2.7,
 # 3.5 (0-5 s; its depth is not registered to colour), synthetic 0.8. Mistakes planted on
 # them: w-x-y-z quaternions 36-87 px, inverted poses 30-54, depth x5 12-39, depth x0.2
-# 55-185, focal x1.25 9-15. A pass needs a median <= 10 px (2.6x the worst correct map,
-# 3x below the pose mistakes) and no alternative that explains the matches 2x better:
-# on correct maps every alternative is 2.2-10x *worse*, while a depth-unit mistake on a
-# short recording (12.3 px at 0-3 s of fr1) re-scores to 3.1 px.
+# 55-185 (7-Scenes 0-10 s: x5 13, x0.2 70), focal x1.25 9-15. A pass needs a median
+# <= 10 px (2.6x the worst correct map, 3x below the pose mistakes) and no alternative
+# that explains the matches 2x better: on correct maps every alternative is 2.2-10x
+# *worse*, while a depth-unit mistake on a short recording (12.3 px at 0-3 s of fr1)
+# re-scores to 3.1 px.
 PASS_MEDIAN_PX = 10.0
 FIX_GAIN = 2.0  # an alternative explains the matches: it passes and is this much better
 MAX_PAIRS = 16  # frame pairs matched per recording (the check's cost: a few ms a pair)
