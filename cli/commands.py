@@ -369,9 +369,11 @@ def _print_map_summary(s: dict) -> None:
     if canonical_index_kind(kind) != kind:
         kind = f"{canonical_index_kind(kind)} (stored as {kind!r} by an earlier reloc)"
     click.echo(f"index          {kind}")
-    built = s["build"].get("pose_check") if isinstance(s.get("build"), dict) else None
-    if built:
-        click.echo(f"poses at build {_pose_check_text(built)}")
+    build = s["build"] if isinstance(s.get("build"), dict) else {}
+    built = [b["pose_check"] for b in [build, *build.get("appended", [])]
+             if isinstance(b, dict) and b.get("pose_check")]
+    if built:  # the checks of the build and of each append
+        click.echo(f"poses at build {'; '.join(_pose_check_text(c) for c in built)}")
     click.echo(f"file size      {human_bytes(s['size_bytes'])}")
 
 
