@@ -148,37 +148,52 @@ def _protocol_rows(results: Results, protocol: str, mode: str | None) -> list[di
 
 
 PROTOCOL_SPLITS = {
-    "revisit": "map the first half of the recording by time, query every frame of the second half",
-    "sparse": "map every N-th frame, query all the others",
+    "revisit": ("map the first half of the recording by time, query every frame of the second half "
+                "(7-Scenes: the first 125 of its 250 shared frames)"),
+    "sparse": "map every N-th frame (N = 10, 20, 30), query all the others",
+    "wide": ("wide baseline: of the recording's keyframes (fr3_teddy: 15° apart, fr1_xyz: 1 s "
+             "apart) map every other one, query the others"),
     "interleaved": ("hold out every 5th frame, at each of the 5 offsets: "
                     "every frame is a query once"),
 }
 
 
+def protocol_family(protocol: str) -> str:
+    """``sparse20`` -> ``sparse``."""
+    return protocol.rstrip("0123456789")
+
+
+def _protocols_in_order(results: Results) -> list[str]:
+    seen: list[str] = []
+    for r in results("protocols")["rows"]:
+        if r["protocol"] not in seen:
+            seen.append(r["protocol"])
+    return seen
+
+
 def readme_protocols(results: Results) -> tuple[str, list[str]]:
-    """One short table per protocol family, index retrieval (the default)."""
-    maps: dict[tuple[str, str], str] = {}
-    for m in results("protocols")["maps"]:
-        maps.setdefault((m["protocol"], short_sequence(m["sequence"])), m["cli"])
-    parts = []
-    for protocol in results("protocols")["protocols"]:
-        rows = []
-        options = []
+    """One table of every protocol and recording, index retrieval (the default)."""
+    rows = []
+    for protocol in _protocols_in_order(results):
         for r in _protocol_rows(results, protocol, "index"):
-            seq = short_sequence(r["sequence"])
-            rows.append([seq, str(r["queries"]), str(r["localized"]),
+            neg = ("–" if r["negatives"] is None
+                   else f"{r['negatives_accepted']} / {r['negatives']}")
+            rows.append([protocol, short_sequence(r["sequence"]), r.get("split", ""),
+                         str(r["queries"]), str(r["localized"]),
                          pct(r["within_2cm_2deg"]), pct(r["within_5cm_5deg"]),
-                         cm_deg(r["median_cm"], r["median_deg"]), str(r["false_accepts"]),
-                         f"{r['negatives_accepted']} / {r['negatives']}",
-                         ms(r["latency_median_ms"])])
-            if protocol != "interleaved":
-                options.append(f"`{maps[(protocol, seq)]}` on {seq}")
-        how = PROTOCOL_SPLITS[protocol] + (f" ({', '.join(options)})" if options else "")
-        header = ["recording", "queries", "localized", "≤ 2 cm, 2°", "≤ 5 cm, 5°",
-                  "median error", "false accepts", "negatives", "median ms"]
-        label = wrap(f"**{protocol.capitalize()}**: {how}.")
-        parts.append(label + "\n\n" + table(header, rows))
-    return "\n\n".join(parts), ["protocols"]
+                         cm_deg(r["median_cm"], r["median_deg"]),
+                         f"{r['false_accepts']} ({r['worse_5cm_5deg']})",
+                         pct(r.get("inside_95")), neg])
+    families = []
+    for protocol in _protocols_in_order(results):
+        fam = protocol_family(protocol)
+        if fam not in families:
+            families.append(fam)
+    label = wrap(" ".join(f"**{fam.capitalize()}**: {PROTOCOL_SPLITS[fam]}." for fam in families))
+    header = ["protocol", "recording", "split", "queries", "localized", "≤ 2 cm, 2°",
+              "≤ 5 cm, 5°", "median error", "false accepts (> 5 cm/5°)", "in 95 % ellipsoid",
+              "negatives"]
+    return label + "\n\n" + table(header, rows), ["protocols"]
 
 
 def readme_speed(results: Results) -> tuple[str, list[str]]:
@@ -204,21 +219,24 @@ def readme_speed(results: Results) -> tuple[str, list[str]]:
 
 def protocols(results: Results) -> tuple[str, list[str]]:
     rows = []
-    for protocol in results("protocols")["protocols"]:
+    for protocol in _protocols_in_order(results):
         for r in _protocol_rows(results, protocol, None):
-            rows.append([protocol, short_sequence(r["sequence"]), r["mode"], str(r["queries"]),
+            neg = ("–" if r["negatives"] is None
+                   else f"{r['negatives_accepted']} / {r['negatives']}")
+            rows.append([protocol, short_sequence(r["sequence"]), r.get("split", ""), r["mode"],
+                         str(r["queries"]),
                          str(r["localized"]), pct(r["within_1cm_1deg"]),
                          pct(r["within_2cm_2deg"]), pct(r["within_5cm_5deg"]),
                          cm_deg(r["median_cm"], r["median_deg"]),
                          cm_deg(r["p90_cm"], r["p90_deg"]),
                          f"{r['false_accepts']} ({r['worse_5cm_5deg']})",
-                         pct(r["recall_at_1"]), str(r["ceiling"]),
-                         f"{r['negatives_accepted']} / {r['negatives']}",
+                         pct(r.get("inside_95")),
+                         pct(r["recall_at_1"]), str(r["ceiling"]), neg,
                          f"{ms(r['latency_median_ms'])} / {ms(r['latency_p95_ms'])}"])
-    header = ["protocol", "recording", "retrieval", "queries", "localized", "≤ 1 cm, 1°",
-              "≤ 2 cm, 2°", "≤ 5 cm, 5°", "median error", "p90 error",
-              "false accepts (> 5 cm/5°)", "recall@1", "ceiling", "negatives accepted",
-              "latency median / p95 ms"]
+    header = ["protocol", "recording", "split", "retrieval", "queries", "localized",
+              "≤ 1 cm, 1°", "≤ 2 cm, 2°", "≤ 5 cm, 5°", "median error", "p90 error",
+              "false accepts (> 5 cm/5°)", "in 95 % ellipsoid", "recall@1", "ceiling",
+              "negatives accepted", "latency median / p95 ms"]
     return table(header, rows), ["protocols"]
 
 

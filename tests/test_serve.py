@@ -640,7 +640,8 @@ def test_the_document_states_statuses_schemas_and_ranges(synth_server):
                 "min_matches": ("integer", {"minimum": 4}),
                 "min_inliers": ("integer", {"minimum": 4}),
                 "min_match_ratio": ("number", {"minimum": 0.0, "maximum": 1.0}),
-                "ransac_px": ("number", {"exclusiveMinimum": 0.0, "maximum": 50.0})}
+                "ransac_px": ("number", {"exclusiveMinimum": 0.0, "maximum": 50.0}),
+                "max_position_std_m": ("number", {"exclusiveMinimum": 0.0, "maximum": 100.0})}
     assert set(expected) == set(QUERY_SETTINGS)
     for name, (kind, bounds) in expected.items():
         for schema in (form[name], query[name]):

@@ -259,14 +259,18 @@ def test_position_cov_is_the_centre_covariance():
         R2, t2 = dR @ R, dR @ t + x[3:]
         samples.append(-R2.T @ t2 - C0)
     empirical = np.cov(np.array(samples).T)
-    np.testing.assert_allclose(position_cov_m2(ref), empirical, rtol=0.1,
+    np.testing.assert_allclose(position_cov_m2(ref, 0.0), empirical, rtol=0.1,
                                atol=0.05 * np.abs(empirical).max())
     # the rotation block does not enter (a bigger one leaves the result as it was)
     cov2 = cov.copy()
     cov2[:3, :3] *= 100
-    np.testing.assert_allclose(position_cov_m2(RefinedPose(R, t, ref.inliers, cov2)),
-                               position_cov_m2(ref))
-    assert position_cov_m2(RefinedPose(R, t, ref.inliers, np.full((6, 6), np.inf))) is None
+    np.testing.assert_allclose(position_cov_m2(RefinedPose(R, t, ref.inliers, cov2), 0.0),
+                               position_cov_m2(ref, 0.0))
+    # the map's own error adds on every axis
+    np.testing.assert_allclose(position_cov_m2(ref, 0.01), position_cov_m2(ref, 0.0)
+                               + 1e-4 * np.eye(3))
+    assert position_cov_m2(RefinedPose(R, t, ref.inliers, np.full((6, 6), np.inf)),
+                           0.0) is None
 
 
 def test_track_errors(tmp_path, map_s10):

@@ -468,7 +468,8 @@ def build_map(
     orb: None = ``OrbConfig()``, or the map's settings when appending (given settings
     must equal them). jobs: processes extracting features (None = one per usable core, as
     ``reloc build-map``; 1 = this one; the map is the same). scheduler: extract on a
-    Dask cluster instead (``reloc.distributed.cluster.connect``: an address, ``local:N`` or a Client; ``jobs`` is then ignored), the
+    Dask cluster instead (``reloc.distributed.cluster.connect``: an address, ``local:N``
+    or a Client; ``jobs`` is then ignored), the
     workers reading the images from the same paths, or, with ``send_images``, getting
     their bytes from this process. progress: optional wrapper of the frame iterator.
     pose_check: check that the added recordings' poses, camera and depths agree

@@ -39,7 +39,12 @@ from reloc.core.geometry import (
 from reloc.core.timing import Stopwatch
 from reloc.core.workers import background
 from reloc.localization import localmap
-from reloc.localization.localize import Localization, Localizer, QueryInput
+from reloc.localization.localize import (
+    MAX_POSITION_STD_M,
+    Localization,
+    Localizer,
+    QueryInput,
+)
 from reloc.localization.localmap import ProjectionSearch, QueryFeatures
 
 logger = logging.getLogger(__name__)
@@ -57,7 +62,9 @@ class TrackConfig:
     """Settings of frame-to-frame tracking (relocalization uses the Localizer's config)."""
 
     min_inliers: int = 30  # distinct inlier keypoints to accept a tracked pose (ORB-SLAM: 30)
-    max_position_std_m: float = 0.05  # camera-centre 1-sigma (worst axis) to accept
+    # camera-centre 1-sigma (worst axis, the map's error included) to accept: as a
+    # relocalized pose (``LocalizeConfig.max_position_std_m``)
+    max_position_std_m: float = MAX_POSITION_STD_M
     search_radii_px: tuple[float, ...] = (15.0, 3.0)  # projection windows, in turn (level 0)
     min_search_matches: int = 40  # fewer in the first window: searched again twice as wide
     coarse_max_matches: int = 200  # refinements before the last use at most this many
@@ -126,19 +133,14 @@ class TrackedFrame:
         }
 
 
-def position_cov_m2(refined: RefinedPose) -> np.ndarray | None:
-    """Covariance (3, 3) of the camera centre in the world frame, m^2, from a refined pose.
-
-    ``RefinedPose.cov`` is of the perturbation X_cam' = exp(w) X_cam + v, order (w, v).
-    The centre C = -R^T t moves to -R^T exp(-w) (exp(w) t + v) = C - R^T v, so
-    Cov(C) = R^T Sigma_vv R with R = R_cam_world. None when the covariance is unknown.
-    """
-    S = np.asarray(refined.cov, np.float64)[3:, 3:]
-    if not np.isfinite(S).all():
+def position_cov_m2(refined: RefinedPose, map_pose_std_m: float) -> np.ndarray | None:
+    """Covariance (3, 3) of the camera centre in the world frame, m^2, of a refined pose
+    (``RefinedPose.position_cov_m2``) plus the map's own pose error, as a relocalized
+    pose's (``Localizer.pose_cov``). None when the covariance is unknown."""
+    C = refined.position_cov_m2
+    if not np.isfinite(C).all():
         return None
-    R = np.asarray(refined.R_cam_world, np.float64)
-    C = R.T @ S @ R
-    return 0.5 * (C + C.T)
+    return C + np.eye(3) * map_pose_std_m ** 2
 
 
 def _std_m(cov: np.ndarray | None) -> float:
@@ -342,11 +344,12 @@ class Tracker:
                 use = pairs[np.linspace(0, len(pairs) - 1, cfg.coarse_max_matches).astype(int)]
             ref = refine_pose(data.features.points_world[use[:, 1]],
                               feats.undist[use[:, 0]], K, R, t,
-                              sigma_px=sigma[use[:, 0]], chi2=chi2, rounds=cfg.refine_rounds)
+                              sigma_px=sigma[use[:, 0]], chi2=chi2, rounds=cfg.refine_rounds,
+                              point_cov_world=loc._point_cov(use[:, 1]))
             R, t = ref.R_cam_world, ref.t_cam_world
             inl = ref.inliers if use is pairs else np.zeros(len(pairs), bool)
         assert ref is not None
-        return _Attempt(ref, pairs, frames, position_cov_m2(ref))
+        return _Attempt(ref, pairs, frames, position_cov_m2(ref, loc.config.map_pose_std_m))
 
     def _projection_search(self, feats: QueryFeatures, frames: np.ndarray) -> ProjectionSearch:
         """A ``ProjectionSearch`` of ``frames`` for this frame's features, combined from the
@@ -371,17 +374,8 @@ class Tracker:
 
     def _covariance_at(self, feats: QueryFeatures, res: Localization, R: np.ndarray,
                        t: np.ndarray) -> np.ndarray | None:
-        """The camera-centre covariance of a relocalized pose, from its inlier matches
-        (``refine_pose`` without steps: the information at the pose, scaled by the scatter)."""
-        pairs = res.inlier_pairs
-        if pairs is None or len(pairs) < 6:
-            return None
-        loc = self.localizer
-        sigma = loc.data.orb_config.scale_factor ** feats.octave[pairs[:, 0]].astype(np.float64)
-        ref = refine_pose(loc.data.features.points_world[pairs[:, 1]],
-                          feats.undist[pairs[:, 0]], loc.camera.K, R, t, sigma_px=sigma,
-                          chi2=float(loc.config.pnp_ransac_px) ** 2, rounds=1, iterations=0)
-        return position_cov_m2(ref)
+        """The camera-centre covariance of a relocalized pose (``Localization.pose_cov``)."""
+        return res.position_cov_m2
 
     def _most_inliers_frame(self, att: _Attempt) -> int:
         rows = att.pairs[att.refined.inliers, 1]
