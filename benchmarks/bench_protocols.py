@@ -53,7 +53,9 @@ from benchmarks.common import RESULTS_DIR, print_table, shared_data_dir, write_j
 FR1 = "rgbd_dataset_freiburg1_xyz"
 FR3 = "rgbd_dataset_freiburg3_teddy"
 KITCHEN = "7scenes_redkitchen"
-OTHER = {FR1: FR3, FR3: FR1, KITCHEN: FR3}
+KITCHEN_SFM = "7scenes_redkitchen_sfm"  # the same frames, posed and scored by the SfM pseudo GT
+SFM_POSES = "sfm_pgt_seq-01.txt"  # (beside seq-01 in ../shared/data/7scenes/redkitchen)
+OTHER = {FR1: FR3, FR3: FR1, KITCHEN: FR3, KITCHEN_SFM: FR3}
 SPARSE_STRIDES = (10, 20, 30)
 HOLDOUT_EVERY = 5
 KITCHEN_MAPPED = 125  # revisit on 7-Scenes: the first 125 of the 250 shared frames
@@ -63,7 +65,7 @@ DEV = (FR1,)  # the development split: the recordings defaults were chosen on
 
 
 def recording_dir(data: Path, name: str) -> Path:
-    if name == KITCHEN:
+    if name in (KITCHEN, KITCHEN_SFM):
         return data / "7scenes" / "redkitchen" / "seq-01"
     return data / "tum" / name
 
@@ -116,10 +118,11 @@ def map_specs(data: Path, protocols: list[str], workdir: Path) -> list[dict[str,
     specs = []
 
     def add(protocol: str, name: str, folder: Path, build: dict[str, Any], cli: str,
-            phase: int = 0, negatives: bool = True) -> None:
+            phase: int = 0, negatives: bool = True, groundtruth: Path | None = None) -> None:
         specs.append({"protocol": protocol, "sequence": name, "phase": phase,
                       "folder": folder, "build": build, "cli": cli,
-                      "split": "dev" if name in DEV else "test", "negatives": negatives})
+                      "split": "dev" if name in DEV else "test", "negatives": negatives,
+                      "groundtruth": groundtruth})
 
     for name in (FR1, FR3):
         seq = recording_dir(data, name)
@@ -148,6 +151,11 @@ def map_specs(data: Path, protocols: list[str], workdir: Path) -> list[dict[str,
         end = round((frames[KITCHEN_MAPPED - 1].timestamp_s + frames[KITCHEN_MAPPED].timestamp_s)
                     / 2 - frames[0].timestamp_s, 3)
         add("revisit", KITCHEN, kitchen, {"range_s": (None, end)}, f"--range :{end}")
+        sfm = kitchen.parent / SFM_POSES
+        if sfm.is_file():  # the same split, posed and scored by the SfM pseudo ground truth
+            add("revisit", KITCHEN_SFM, kitchen, {"range_s": (None, end), "poses": sfm},
+                f"--range :{end} --poses {SFM_POSES} (evaluate --groundtruth {SFM_POSES})",
+                negatives=False, groundtruth=sfm)
     return specs
 
 
@@ -254,7 +262,7 @@ def main(argv: list[str] | None = None) -> None:
         for mode in modes:
             config = LocalizeConfig(**{**overrides, "retrieval": mode})
             loc = load_localizer(path, config)
-            res = evaluate(seq_dir, loc, negatives_dir=neg)
+            res = evaluate(seq_dir, loc, negatives_dir=neg, groundtruth=spec["groundtruth"])
             key = f"{spec['protocol']}/{spec['sequence']}/{mode}"
             acc = per_query.setdefault(key, {"queries": [], "negatives": []})
             acc["queries"] += res.queries
@@ -272,7 +280,7 @@ def main(argv: list[str] | None = None) -> None:
                                     groundtruth_std_m=LocalizeConfig(**overrides).map_pose_std_m)
         rows.append(_row(summary, protocol, sequence, mode))
     for protocol in sorted({s["protocol"] for s in specs}):
-        for name in (FR1, FR3, KITCHEN):
+        for name in (FR1, FR3, KITCHEN, KITCHEN_SFM):
             ix = per_query.get(f"{protocol}/{name}/index")
             ex = per_query.get(f"{protocol}/{name}/exact")
             if not ix or not ex:
@@ -298,8 +306,8 @@ def main(argv: list[str] | None = None) -> None:
     write_json(args.out, {
         "benchmark": "protocols", "protocols": protocols, "modes": modes,
         "config": dataclasses.asdict(LocalizeConfig(**overrides)), "orb_config": orb.to_dict(),
-        "maps": [{k: str(v) if k == "folder" else v for k, v in s.items() if k != "build"}
-                 for s in specs],
+        "maps": [{k: (str(v) if k in ("folder", "groundtruth") and v is not None else v)
+                  for k, v in s.items() if k != "build"} for s in specs],
         "dev_split": [d.replace("rgbd_dataset_", "") for d in DEV],
         "rows": rows, "ratios": ratios, "seconds": time.perf_counter() - t_start})
     print(f"wrote {args.out}")
