@@ -249,6 +249,18 @@ def protocol_maps(results: Results) -> tuple[str, list[str]]:
                  rows), ["protocols"]
 
 
+def ablations(results: Results) -> tuple[str, list[str]]:
+    rows = [[r["protocol"], short_sequence(r["sequence"]), r["split"], r["variant"],
+             str(r["localized"]), pct(r["within_1cm_1deg"]), pct(r["within_2cm_2deg"]),
+             pct(r["within_5cm_5deg"]),
+             "–" if r["median_cm"] is None else f"{r['median_cm']:.2f} cm",
+             f"{r['false_accepts']} ({r['worse_5cm_5deg']})", pct(r["inside_95"])]
+            for r in results("ablations")["rows"]]
+    return table(["protocol", "recording", "split", "variant", "localized", "≤ 1 cm, 1°",
+                  "≤ 2 cm, 2°", "≤ 5 cm, 5°", "median error", "false accepts (> 5 cm/5°)",
+                  "in 95 % ellipsoid"], rows), ["ablations"]
+
+
 def protocol_ratios(results: Results) -> tuple[str, list[str]]:
     rows = [[r["protocol"], short_sequence(r["sequence"]), ratio(r["ratio"]),
              f"{ratio(r['ci95_low'])} – {ratio(r['ci95_high'])}"]
@@ -646,6 +658,7 @@ TABLES: dict[str, Callable[[Results], tuple[str, list[str]]]] = {
     "protocols": protocols,
     "protocol-maps": protocol_maps,
     "protocol-ratios": protocol_ratios,
+    "ablations": ablations,
     "release": release,
     "poses": poses,
     "query": query,

@@ -302,8 +302,17 @@ def create_app(service: Service, routers: Iterable[Any] = ()) -> Any:
     # refusals of the framework (404, 405, a typed parameter's 422) in the error schema too
     @app.exception_handler(StarletteHTTPException)
     async def http_exception(request, exc):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # every method of the path, not only its first route's
+            methods = set()
+            for route in app.routes:
+                regex = getattr(route, "path_regex", None)
+                if regex is not None and regex.match(request.url.path):
+                    methods |= set(getattr(route, "methods", None) or ())
+            if methods:
+                headers["Allow"] = ", ".join(sorted(methods))
         return error_response(HTTPError(exc.status_code, str(exc.detail), request.url.path,
-                                        headers=dict(exc.headers or {})))
+                                        headers=headers))
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request, exc):

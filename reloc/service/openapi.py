@@ -50,6 +50,10 @@ def _vec(n: int) -> dict[str, Any]:
     return {"type": "array", "items": _NUMBER, "minItems": n, "maxItems": n}
 
 
+def _mat(n: int) -> dict[str, Any]:
+    return {"type": "array", "items": _vec(n), "minItems": n, "maxItems": n}
+
+
 def _obj(props: dict[str, Any], required: list[str] | None = None, *, extra: bool = False,
          description: str | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"type": "object", "properties": props,
@@ -82,6 +86,8 @@ LOCALIZATION = _obj({
     "n_keypoints": _INT, "n_matches": _INT, "n_inliers": _INT, "n_inliers_best_view": _INT,
     "match_ratio": _NUMBER, "n_candidates": _INT, "n_verified": _INT, "n_local_frames": _INT,
     "accepted_by": {"enum": ["local_map", "best_view", None]},
+    "checks": _nullable({"type": "object", "additionalProperties": _NUMBER,
+                         "description": "the acceptance figures of the pose"}),
     "homography": _nullable(_obj({**_RELATIVE, "H": {"type": "array", "items": _vec(3),
                                                      "minItems": 3, "maxItems": 3}},
                                  required=list(_RELATIVE))),
@@ -90,8 +96,12 @@ LOCALIZATION = _obj({
     "pose": _nullable(_obj({"t_world_cam": _vec(3), "quat_world_cam_xyzw": _vec(4),
                             "reproj_rmse_px": {"type": ["number", "null"]},
                             "position_std_m": {"type": ["number", "null"]},
+                            "rotation_std_deg": {"type": ["number", "null"]},
+                            "position_cov_m2": _nullable(_mat(3)),
+                            "pose_cov": _nullable(_mat(6)),
                             "relative_rotation_deg": {"type": ["number", "null"]}},
-                           description="camera to world (TUM convention)")),
+                           description="camera to world (TUM convention); pose_cov: order x y "
+                                       "z rx ry rz, world frame, m^2 and rad^2")),
     "distance_m": {"type": ["number", "null"]},
     "distance_source": {"enum": ["query_depth", "map_points", None]},
     "distance_centre_m": {"type": ["number", "null"]},
@@ -125,7 +135,23 @@ MAP_INFO = _obj({"path": _STR, "format_version": _INT, "n_frames": _INT, "n_held
                 description="What reloc info --json says about the map (docs/cli.md); its "
                             "camera is the map's (reloc serve --camera may query with another).")
 
-SCHEMAS = {"Error": ERROR, "Localization": LOCALIZATION, "Health": HEALTH, "MapInfo": MAP_INFO}
+TRACKED_FRAME = _obj({
+    "session": _STR,
+    "timestamp": {"type": ["number", "null"]},
+    "image": _STR,
+    "status": {"enum": ["tracked", "relocalized", "lost"]},
+    "reason": {"type": ["string", "null"]},
+    "t_world_cam": _nullable(_vec(7)),
+    "position_cov_m2": _nullable(_mat(3)),
+    "n_keypoints": _INT, "n_inliers": _INT, "n_local_frames": _INT,
+    "gt": _nullable({"type": "object", "additionalProperties": {"type": ["number", "null"]}}),
+    "timings_ms": {"type": "object", "additionalProperties": _NUMBER},
+}, description="A frames.jsonl object of reloc track (docs/cli.md) and its session.")
+
+TRACK_ENDED = _obj({"session": _STR, "ended": {"const": True}})
+
+SCHEMAS = {"Error": ERROR, "Localization": LOCALIZATION, "Health": HEALTH, "MapInfo": MAP_INFO,
+           "TrackedFrame": TRACKED_FRAME, "TrackEnded": TRACK_ENDED}
 
 _RETRY_AFTER = {"Retry-After": {"description": "seconds to wait before retrying",
                                 "schema": {"type": "integer", "minimum": 0}}}
@@ -133,6 +159,7 @@ _RETRY_AFTER = {"Retry-After": {"description": "seconds to wait before retrying"
 #: When each refusal is given (the description of its status in the document).
 STATUS_DESCRIPTIONS: dict[int, str] = {
     400: "not a readable image, or a malformed multipart form",
+    404: "no such tracking session",
     401: "a missing or wrong bearer token (the service was started with --token-file)",
     413: "the body is larger than reloc serve's --max-body-mb",
     415: "a content type other than multipart/form-data, image/png or image/jpeg",
@@ -194,9 +221,10 @@ def query_fields() -> dict[str, dict[str, Any]]:
             **{name: setting_schema(s) for name, s in QUERY_SETTINGS.items()}}
 
 
-def localize_request() -> dict[str, Any]:
-    """``openapi_extra`` of ``POST /v1/localize``: the body and the query parameters."""
-    fields = query_fields()
+def localize_request(fields: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """``openapi_extra`` of ``POST /v1/localize`` (``fields``: ``query_fields()``), or of an
+    endpoint that takes an image with other fields: the body and the query parameters."""
+    fields = query_fields() if fields is None else fields
     form = {"type": "object", "required": ["image"], "additionalProperties": False,
             "properties": {"image": {"type": "string", "format": "binary",
                                      "description": "the image, of the size of the "
@@ -215,6 +243,19 @@ def localize_request() -> dict[str, Any]:
                for t in IMAGE_CONTENT_TYPES},
         }},
     }
+
+
+SESSION_PARAMETER = {"name": "session", "in": "path", "required": True,
+                     "schema": {"type": "string", "pattern": "^[A-Za-z0-9_.-]{1,64}$"},
+                     "description": "the session: 1-64 letters, digits, '_', '.' or '-'"}
+
+
+def track_request() -> dict[str, Any]:
+    """``openapi_extra`` of ``POST /v1/track/{session}``: the image, ``name`` and
+    ``timestamp`` (no settings); the session parameter is FastAPI's (``finish`` gives it
+    ``SESSION_PARAMETER``'s schema)."""
+    fields = {k: v for k, v in query_fields().items() if k in ("name", "timestamp")}
+    return localize_request(fields)
 
 
 _UNAUTHORIZED = {"description": STATUS_DESCRIPTIONS[401], "content": _json(_ref("Error")),
@@ -238,6 +279,9 @@ def finish(document: dict[str, Any], token_required: bool) -> dict[str, Any]:
                 answers["422"] = {"description": "a parameter of the wrong type or out of "
                                                  "its range",
                                   "content": _json(_ref("Error"))}
+            for param in operation.get("parameters", []):
+                if param.get("in") == "path" and param.get("name") == "session":
+                    param.update(copy.deepcopy(SESSION_PARAMETER))
             if token_required:
                 answers["401"] = copy.deepcopy(_UNAUTHORIZED)
                 operation["security"] = [{"bearer": []}]

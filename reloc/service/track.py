@@ -169,8 +169,13 @@ def add_track_routes(app: Any, service: Any, parse_request: Callable, split_fiel
             return error_response(exc)
         return JSONResponse({"session": session, "ended": True})
 
+    from reloc.service import openapi
+
     track.__annotations__["request"] = Request  # (as the app's localize: by annotation)
     app.post("/v1/track/{session}", summary="track one frame of a camera stream: the "
-             "frames.jsonl object of reloc track")(track)
-    app.delete("/v1/track/{session}", summary="end a tracking session")(end)
+             "frames.jsonl object of reloc track", openapi_extra=openapi.track_request(),
+             responses=openapi.responses(openapi.schema_ref("TrackedFrame"),
+                                         400, 413, 415, 422, 503, 504))(track)
+    app.delete("/v1/track/{session}", summary="end a tracking session",
+               responses=openapi.responses(openapi.schema_ref("TrackEnded"), 404, 422))(end)
     return sessions
