@@ -176,11 +176,11 @@ def readme_protocols(results: Results) -> tuple[str, list[str]]:
     rows = []
     for protocol in _protocols_in_order(results):
         for r in _protocol_rows(results, protocol, "index"):
-            neg = ("–" if r["negatives"] is None
+            neg = ("–" if not r["negatives"]  # (none tried)
                    else f"{r['negatives_accepted']} / {r['negatives']}")
-            rows.append([protocol, short_sequence(r["sequence"]), r.get("split", ""),
-                         str(r["queries"]), str(r["localized"]),
-                         pct(r["within_2cm_2deg"]), pct(r["within_5cm_5deg"]),
+            rows.append([protocol, short_sequence(r["sequence"]).replace("7scenes_", ""),
+                         r.get("split", ""), f"{r['localized']} / {r['queries']}",
+                         pct(r["within_5cm_5deg"]),
                          cm_deg(r["median_cm"], r["median_deg"]),
                          f"{r['false_accepts']} ({r['worse_5cm_5deg']})",
                          pct(r.get("inside_95")), neg])
@@ -190,9 +190,8 @@ def readme_protocols(results: Results) -> tuple[str, list[str]]:
         if fam not in families:
             families.append(fam)
     label = wrap(" ".join(f"**{fam.capitalize()}**: {PROTOCOL_SPLITS[fam]}." for fam in families))
-    header = ["protocol", "recording", "split", "queries", "localized", "≤ 2 cm, 2°",
-              "≤ 5 cm, 5°", "median error", "false accepts (> 5 cm/5°)", "in 95 % ellipsoid",
-              "negatives"]
+    header = ["protocol", "recording", "split", "localized", "≤ 5 cm, 5°", "median error",
+              "false accepts", "in 95 %", "negatives"]
     return label + "\n\n" + table(header, rows), ["protocols"]
 
 
@@ -221,7 +220,7 @@ def protocols(results: Results) -> tuple[str, list[str]]:
     rows = []
     for protocol in _protocols_in_order(results):
         for r in _protocol_rows(results, protocol, None):
-            neg = ("–" if r["negatives"] is None
+            neg = ("–" if not r["negatives"]  # (none tried)
                    else f"{r['negatives_accepted']} / {r['negatives']}")
             rows.append([protocol, short_sequence(r["sequence"]), r.get("split", ""), r["mode"],
                          str(r["queries"]),
