@@ -463,18 +463,26 @@ def report_markdown(result: EvaluationResult, plots: bool = True) -> str:
 
 def check_report_dir(out_dir: str | Path, overwrite: bool) -> Path:
     """Fail early if a report may not be written to ``out_dir``."""
+    return check_output_dir(out_dir, overwrite, marker=MARKER, kind="a reloc report",
+                            noun="report folder")
+
+
+def check_output_dir(out_dir: str | Path, overwrite: bool, *, marker: str, kind: str,
+                     noun: str = "output folder") -> Path:
+    """Fail early (``EvaluationError``) if an output folder may not be written: it is not a
+    folder, holds files but no ``marker`` (not ``kind``: never replaced), is there without
+    ``overwrite``, or its parent is missing or not writable."""
     out_dir = Path(out_dir)
     if out_dir.exists():
         if not out_dir.is_dir():
             raise EvaluationError("exists and is not a folder", where=out_dir)
-        entries = list(out_dir.iterdir())
-        if entries:
-            if not (out_dir / MARKER).is_file():
+        if any(out_dir.iterdir()):
+            if not (out_dir / marker).is_file():
                 raise EvaluationError(
-                    "folder exists and is not a reloc report; refusing to replace it",
+                    f"folder exists and is not {kind}; refusing to replace it",
                     where=out_dir, hint="choose a new or empty folder with -o")
             if not overwrite:
-                raise EvaluationError("report folder already exists", where=out_dir,
+                raise EvaluationError(f"{noun} already exists", where=out_dir,
                                       hint="pass --overwrite to replace it")
     parent = out_dir.parent if str(out_dir.parent) else Path(".")
     if not parent.is_dir():

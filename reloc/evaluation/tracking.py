@@ -34,6 +34,7 @@ from reloc._version import __version__
 from reloc.core.errors import EvaluationError
 from reloc.core.fsutil import swap_into_place
 from reloc.evaluation.metrics import error_stats, fraction, latency_stats
+from reloc.evaluation.report import check_output_dir
 from reloc.io.streams import FrameStream, StreamFrame
 from reloc.localization.localize import QueryInput
 from reloc.localization.tracker import (
@@ -60,24 +61,7 @@ class TrackResult:
 
 def check_track_dir(out_dir: str | Path, overwrite: bool) -> Path:
     """Fail early if the folder may not be written (not ours, or there and no overwrite)."""
-    out_dir = Path(out_dir)
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise EvaluationError("exists and is not a folder", where=out_dir)
-        if any(out_dir.iterdir()):
-            if not (out_dir / MARKER).is_file():
-                raise EvaluationError("folder exists and is not a reloc track output; "
-                                      "refusing to replace it", where=out_dir,
-                                      hint="choose a new or empty folder with -o")
-            if not overwrite:
-                raise EvaluationError("output folder already exists", where=out_dir,
-                                      hint="pass --overwrite to replace it")
-    parent = out_dir.parent if str(out_dir.parent) else Path(".")
-    if not parent.is_dir():
-        raise EvaluationError("output folder's parent does not exist", where=parent)
-    if not os.access(parent, os.W_OK):
-        raise EvaluationError("output folder's parent is not writable", where=parent)
-    return out_dir
+    return check_output_dir(out_dir, overwrite, marker=MARKER, kind="a reloc track output")
 
 
 def _query(frame: StreamFrame, tracker: Tracker) -> QueryInput:
