@@ -13,7 +13,9 @@ inputs and outputs (timings in ``Localization.timings_ms``):
              least ``min_hypothesis_inliers`` inliers it is verified against the local
              map (``reloc.localization.localmap``: the 3D points of the mapped views near the
              hypothesis projected into the query, matched, the pose refined), unless it
-             lies within 5 cm and 3 degrees of a pose verified before. The pose with most
+             lies within 5 cm and 3 degrees of a pose verified before. A pose whose camera
+             centre has a 1-sigma (``pose_cov``, the map's own error included) above
+             ``max_position_std_m`` is rejected. Of the others, the pose with most
              distinct query keypoints as inliers wins (its candidate is the best view);
              it is accepted with at least ``min_inliers``. A pose with ``stop_inliers``
              ends the loop early.
