@@ -627,29 +627,25 @@ def _refined(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.
     """``RefinedPose`` with the covariance as ``refine_pose`` computes it."""
     from reloc.core import geometry as g
 
-    cov = np.full((6, 6), np.inf)
-    if inl.sum() >= 4:
-        _, r = g._residuals(X, uv, sig, R, t, K)
-        info = g._information(X, uv, sig, wts, inl, R, t, K)
-        dof = max(2 * float(wts[inl].sum()) - 6, 1.0)
-        with contextlib.suppress(np.linalg.LinAlgError):
-            cov = np.linalg.inv(info) * float((wts[inl] * (r[inl] ** 2).sum(axis=1)).sum()) / dof
-    return g.RefinedPose(R, t, inl, cov)
+    # (pixel noise only: the libraries take no per-point 2 x 2 weights)
+    return g.RefinedPose(R, t, inl, g._covariance(X, uv, sig, None, wts, inl, R, t, K))
 
 
 def _inliers(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, R: np.ndarray, t: np.ndarray,
              K: np.ndarray, chi2: float) -> np.ndarray:
-    from reloc.core.geometry import _residuals
+    from reloc.core.geometry import _pixel_residuals
 
-    _, r = _residuals(X, uv, sig, R, t, K)
+    _, r = _pixel_residuals(X, uv, R, t, K)
     with np.errstate(invalid="ignore"):
-        return (r ** 2).sum(axis=1) <= chi2
+        return (r ** 2).sum(axis=1) / sig ** 2 <= chi2
 
 
 def refine_opencv(points_world: Any, points_px: Any, K: np.ndarray, R_cam_world: np.ndarray,
                   t_cam_world: np.ndarray, *, sigma_px: Any = 1.0, chi2: float = 5.991,
-                  weights: Any = 1.0, rounds: int = 3, iterations: int = 3) -> Any:
-    """``refine_pose`` on OpenCV: ``solvePnPRefineLM`` (plain least squares: no robust
+                  weights: Any = 1.0, rounds: int = 3, iterations: int = 3,
+                  point_cov_world: Any = None) -> Any:
+    """``refine_pose`` on OpenCV (``point_cov_world`` ignored: no per-point weights):
+    ``solvePnPRefineLM`` (plain least squares: no robust
     kernel, no per-point sigma) on the inliers of the current pose (sigma-scaled chi2 test,
     as reloc's), ``rounds`` times or until the inliers settle."""
     import cv2
@@ -677,8 +673,9 @@ def refine_opencv(points_world: Any, points_px: Any, K: np.ndarray, R_cam_world:
 def refine_poselib(points_world: Any, points_px: Any, K: np.ndarray, R_cam_world: np.ndarray,
                    t_cam_world: np.ndarray, *, sigma_px: Any = 1.0, chi2: float = 5.991,
                    weights: Any = 1.0, rounds: int = 3, iterations: int = 3,
-                   size: tuple[int, int] = (640, 480)) -> Any:
-    """``refine_pose`` on PoseLib: ``refine_absolute_pose`` with a Huber loss at sqrt(chi2)
+                   size: tuple[int, int] = (640, 480), point_cov_world: Any = None) -> Any:
+    """``refine_pose`` on PoseLib (``point_cov_world`` ignored: no per-point weights):
+    ``refine_absolute_pose`` with a Huber loss at sqrt(chi2)
     px (robust, but one scale for all points: no per-point sigma), first on all points,
     then on the inliers (reloc's sigma-scaled test), ``rounds`` times or until they settle."""
     import poselib
