@@ -566,42 +566,6 @@ def _pnp_result(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R: np.ndarray, t: 
     return PnPResult(R, t, inl, float(np.sqrt(np.mean(err[inl] ** 2))))
 
 
-def pnp_opencv(points_world: Any, points_px: Any, K: np.ndarray, *, ransac_px: float = 3.0,
-               iterations: int = 300, confidence: float = 0.999, min_points: int = 6,
-               refine: bool = True) -> Any:
-    """``solve_pnp`` on OpenCV alone: the same ``solvePnPRansac`` (AP3P), then
-    ``solvePnPRefineLM`` on the inliers in place of reloc's Gauss-Newton (inliers
-    re-selected after each of at most two refinements, as ``solve_pnp`` does)."""
-    import cv2
-
-    from reloc.core.geometry import reprojection_errors_px
-
-    obj = np.ascontiguousarray(points_world, np.float64).reshape(-1, 3)
-    img = np.ascontiguousarray(points_px, np.float64).reshape(-1, 2)
-    if len(obj) < max(4, min_points):
-        return None
-    try:
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-            obj.reshape(-1, 1, 3), img.reshape(-1, 1, 2), K, None, iterationsCount=iterations,
-            reprojectionError=ransac_px, confidence=confidence, flags=cv2.SOLVEPNP_AP3P)
-    except cv2.error:
-        return None
-    if not ok or inliers is None or len(inliers) < 4:
-        return None
-    inl = inliers.reshape(-1)
-    if refine:
-        for _ in range(2):
-            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-            err = reprojection_errors_px(obj, img, K, cv2.Rodrigues(rvec)[0], tvec.reshape(3))
-            new = np.flatnonzero(err <= ransac_px)
-            if len(new) < 4:
-                return None
-            if np.array_equal(new, inl):
-                break
-            inl = new
-    return _pnp_result(obj, img, K, cv2.Rodrigues(rvec)[0], tvec.reshape(3), ransac_px)
-
-
 def pnp_poselib(points_world: Any, points_px: Any, K: np.ndarray, *, ransac_px: float = 3.0,
                 iterations: int = 300, confidence: float = 0.999, min_points: int = 6,
                 size: tuple[int, int] = (640, 480)) -> Any:
@@ -746,8 +710,8 @@ def bench_pose(cap: Capture, size: tuple[int, int], rounds: int) -> dict[str, An
     from reloc.core.geometry import refine_pose, solve_pnp
 
     pnp_methods = {
+        # (reloc's solve_pnp is OpenCV's solvePnPRansac + solvePnPRefineLM already)
         "reloc solve_pnp (cv2 RANSAC + LM)": solve_pnp,
-        "OpenCV solvePnPRansac + solvePnPRefineLM": pnp_opencv,
         "PoseLib estimate_absolute_pose": lambda *a, **kw: pnp_poselib(*a, size=size, **kw),
     }
     ref_methods = {
@@ -1063,7 +1027,7 @@ def swapped(pieces: tuple[str, ...], size: tuple[int, int]) -> Iterator[None]:
             stack.enter_context(patched(localmap.ProjectionSearch, "search",
                                         projection_search_numpy(localmap.ProjectionSearch.search)))
         if "opencv" in pieces:
-            stack.enter_context(patched(loc_mod, "solve_pnp", pnp_opencv))
+            # (solve_pnp is OpenCV's already: only the refinement is swapped)
             stack.enter_context(patched(localmap, "refine_pose", refine_opencv))
         if "poselib" in pieces:
             stack.enter_context(patched(loc_mod, "solve_pnp", lambda *a, **kw: pnp_poselib(

@@ -387,6 +387,8 @@ def largest_std(cov: np.ndarray) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
 
 
+CHI2_3DOF_95 = 7.815  # the 95 % quantile of chi-square with 3 degrees of freedom
+
 # Kinect-style depth noise: sigma_z = k z^2 (Khoshelham & Elberink 2012: ~1.5 mm at 1 m,
 # 4 cm at 5 m for the Kinect v1 that recorded TUM RGB-D and 7-Scenes). A physical figure of
 # the sensor, not fitted to any of our data.
@@ -509,7 +511,7 @@ def refine_pose(
     scale each point's share of the cost (e.g. 1/n for n observations of one keypoint).
 
     ``point_cov_world`` (N, 3, 3), m^2: the uncertainty of each 3D point (its noise
-    model, ``reloc.core.camera.depth_point_cov``). Projected into the image at the
+    model, ``depth_point_cov_world``). Projected into the image at the
     current pose and added to sigma_px^2, it weighs each residual by its whole
     uncertainty (a noisy far point counts less) and enters the covariance. It does not
     change which points are inliers.

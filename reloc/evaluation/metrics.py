@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from reloc.core.geometry import CHI2_3DOF_95
 from reloc.core.timing import STAGES
 
 WITHIN_THRESHOLDS: tuple[tuple[str, float, float], ...] = (
@@ -184,7 +185,6 @@ def distance_errors(distance_m: np.ndarray, reference_m: np.ndarray) -> np.ndarr
 # -------------------------------------------------------------------------- summary
 
 
-CHI2_3DOF_95 = 7.815  # 95 % quantile of chi-square with 3 degrees of freedom
 
 
 def normalized_position_errors(err_m: np.ndarray, cov_m2: np.ndarray,

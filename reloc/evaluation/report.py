@@ -42,8 +42,9 @@ import numpy as np
 from reloc._version import __version__
 from reloc.core.errors import EvaluationError
 from reloc.core.fsutil import swap_into_place
+from reloc.core.geometry import CHI2_3DOF_95
 from reloc.evaluation.evaluator import EvaluationResult, QueryRecord
-from reloc.evaluation.metrics import CHI2_3DOF_95, STAGES, WITHIN_THRESHOLDS, as_float
+from reloc.evaluation.metrics import STAGES, WITHIN_THRESHOLDS, as_float
 from reloc.io.tum import write_trajectory
 
 MARKER = ".reloc-report"

@@ -47,6 +47,7 @@ import numpy as np
 from reloc.core import kernels
 from reloc.core.camera import Camera
 from reloc.core.geometry import (
+    CHI2_3DOF_95,
     DEPTH_NOISE_PER_M,
     RelativePose,
     axis_angle,
@@ -78,7 +79,6 @@ logger = logging.getLogger(__name__)
 STATUS_LOCALIZED = "localized"
 STATUS_NO_MATCH = "no_match"
 MAX_TWO_VIEW_POINTS = 200  # correspondences used for the homography and essential matrix
-CHI2_3DOF_95 = 7.815  # the 95 % quantile of chi-square with 3 degrees of freedom
 MAX_POSITION_STD_M = 0.05 / math.sqrt(CHI2_3DOF_95)  # (LocalizeConfig.max_position_std_m)
 
 
@@ -563,7 +563,7 @@ class Localizer:
             cov = pose_covariance(
                 X[hyp.inliers], feats.undist[qi], K, hyp.R_cam_world, hyp.t_cam_world,
                 sigma_px=self.data.orb_config.scale_factor ** feats.octave[qi].astype(float),
-                point_cov_world=self._point_cov(rows))
+                point_cov_world=self.point_cov(rows))
             inl = np.ones(len(seed), bool)
             res = LocalMapResult(hyp.R_cam_world, hyp.t_cam_world, seed[:, :2], inl, 1, cov)
             return _Verified(cand, hyp.n_inliers, res, self)
@@ -576,7 +576,7 @@ class Localizer:
                               depth_noise_per_m=cfg.depth_noise_per_m or None)
         return _Verified(cand, hyp.n_inliers, res, self)
 
-    def _point_cov(self, rows: np.ndarray) -> np.ndarray | None:
+    def point_cov(self, rows: np.ndarray) -> np.ndarray | None:
         """The noise model's covariance of map points ``rows`` (None when it is off)."""
         if not self.config.depth_noise_per_m:
             return None

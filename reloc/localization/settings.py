@@ -85,6 +85,8 @@ QUERY_SETTINGS: dict[str, Setting] = {
                                "of matched keypoints (0=off).", 0.0, 1.0),
     "ransac_px": Setting(float, 3.0, "PnP and homography RANSAC threshold in pixels.", 0.0,
                          50.0, low_open=True),
+    # (= localize.MAX_POSITION_STD_M, 5 cm / sqrt(chi-square 3 dof at 95 %); this module
+    # imports nothing of the pipeline)
     "max_position_std_m": Setting(float, 0.05 / math.sqrt(7.815),
                                   "Largest 1-sigma of the camera centre (m) to accept a pose.",
                                   0.0, 100.0, low_open=True),

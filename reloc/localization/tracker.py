@@ -33,6 +33,7 @@ from reloc.core.geometry import (
     RefinedPose,
     cam_from_world,
     cam_from_world_to_tum,
+    largest_std,
     pose_errors,
     refine_pose,
 )
@@ -111,9 +112,7 @@ class TrackedFrame:
     @property
     def position_std_m(self) -> float | None:
         """The largest 1-sigma of the camera centre along any direction, metres."""
-        if self.position_cov_m2 is None:
-            return None
-        return float(np.sqrt(max(np.linalg.eigvalsh(self.position_cov_m2).max(), 0.0)))
+        return None if self.position_cov_m2 is None else largest_std(self.position_cov_m2)
 
     def to_dict(self) -> dict[str, Any]:
         """One line of ``frames.jsonl`` (docs/cli.md, "reloc track")."""
@@ -144,9 +143,7 @@ def position_cov_m2(refined: RefinedPose, map_pose_std_m: float) -> np.ndarray |
 
 
 def _std_m(cov: np.ndarray | None) -> float:
-    if cov is None:
-        return np.inf
-    return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
+    return np.inf if cov is None else largest_std(cov)
 
 
 @dataclass
@@ -345,7 +342,7 @@ class Tracker:
             ref = refine_pose(data.features.points_world[use[:, 1]],
                               feats.undist[use[:, 0]], K, R, t,
                               sigma_px=sigma[use[:, 0]], chi2=chi2, rounds=cfg.refine_rounds,
-                              point_cov_world=loc._point_cov(use[:, 1]))
+                              point_cov_world=loc.point_cov(use[:, 1]))
             R, t = ref.R_cam_world, ref.t_cam_world
             inl = ref.inliers if use is pairs else np.zeros(len(pairs), bool)
         assert ref is not None
