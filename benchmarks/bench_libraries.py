@@ -706,6 +706,14 @@ def _agreement(results: dict[str, list], ref: str, calls: list[dict], n_inl: Cal
     return out
 
 
+def refine_numpy(*a: Any, **kw: Any) -> Any:
+    """``refine_pose`` with the compiled kernels off (its numpy loop)."""
+    from reloc.core.geometry import refine_pose
+
+    with kernels_mode("numpy"):
+        return refine_pose(*a, **kw)
+
+
 def bench_pose(cap: Capture, size: tuple[int, int], rounds: int) -> dict[str, Any]:
     from reloc.core.geometry import refine_pose, solve_pnp
 
@@ -715,7 +723,8 @@ def bench_pose(cap: Capture, size: tuple[int, int], rounds: int) -> dict[str, An
         "PoseLib estimate_absolute_pose": lambda *a, **kw: pnp_poselib(*a, size=size, **kw),
     }
     ref_methods = {
-        "reloc refine_pose (Huber, sigma, GN numpy)": refine_pose,
+        "reloc refine_pose (Huber, noise model; compiled)": refine_pose,
+        "reloc refine_pose (numpy twin)": refine_numpy,
         "OpenCV solvePnPRefineLM rounds": refine_opencv,
         "PoseLib refine_absolute_pose (Huber) rounds": (
             lambda *a, **kw: refine_poselib(*a, size=size, **kw)),

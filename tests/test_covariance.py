@@ -160,3 +160,35 @@ def test_pose_difference_inverts_the_perturbation():
     Ra, ta = _perturbed(R, t, d)
     np.testing.assert_allclose(pose_difference(Ra, ta, R, t), d, atol=1e-12)
     assert cam_from_world_to_tum(R, t).shape == (7,)
+
+
+@pytest.mark.parametrize("noise_model", [True, False])
+def test_compiled_refinement_equals_its_numpy_twin(noise_model, kernel_mode):
+    """``kernels.refine_pose`` (the whole refinement compiled) and the numpy loop of
+    ``refine_pose``: the same inliers, poses and covariances to rounding, on scenes with
+    a third of the matches wrong, weighted points and points behind the camera."""
+    from reloc.core import kernels
+
+    kernel_mode("numba")
+    assert kernels.enabled(), "numba is part of the base install"
+    rng = np.random.default_rng(11)
+    for trial in range(20):
+        R, t, X = _scene(rng, n=int(rng.integers(8, 300)))
+        n = len(X)
+        uv = _project(X, R, t) + rng.normal(0, 1.5, (n, 2))
+        uv[:n // 3] += rng.normal(0, 40, (n // 3, 2))
+        X[-2:] = -X[-2:] * 3 if trial % 4 == 0 else X[-2:]  # (behind the camera)
+        sig = 1.2 ** rng.integers(0, 8, n)
+        wts = rng.uniform(0.3, 1.0, n) if trial % 2 else 1.0
+        pcov = (depth_point_cov_world(X @ R.T + t, sig, K[0, 0], K[1, 1], R.T)
+                if noise_model else None)
+        start = _perturbed(R, t, rng.normal(0, 0.02, 6))
+        kw = dict(sigma_px=sig, weights=wts, point_cov_world=pcov)
+        got = refine_pose(X, uv, K, *start, **kw)
+        kernel_mode("numpy")
+        want = refine_pose(X, uv, K, *start, **kw)
+        kernel_mode("numba")
+        assert np.array_equal(got.inliers, want.inliers)
+        np.testing.assert_allclose(got.R_cam_world, want.R_cam_world, atol=1e-12)
+        np.testing.assert_allclose(got.t_cam_world, want.t_cam_world, atol=1e-12)
+        np.testing.assert_allclose(got.cov, want.cov, rtol=1e-9, atol=1e-15)

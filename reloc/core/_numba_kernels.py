@@ -326,3 +326,187 @@ def frame_votes(dist, rows, offsets, n_frames, ratio, max_distance, votes
                 d2 = largest
             if best and dcl[a] <= max_distance and dcl[a] < ratio * d2:
                 votes[f] += 1
+
+
+@_jit
+def _rotation_of(w):  # pragma: no cover - compiled
+    # Rodrigues: the rotation matrix of the rotation vector w (as cv2.Rodrigues)
+    theta = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    R = np.eye(3)
+    if theta < 2.220446049250313e-16:
+        return R
+    kx, ky, kz = w[0] / theta, w[1] / theta, w[2] / theta
+    c, s = np.cos(theta), np.sin(theta)
+    c1 = 1.0 - c
+    R[0, 0] = c + c1 * kx * kx
+    R[0, 1] = c1 * kx * ky - s * kz
+    R[0, 2] = c1 * kx * kz + s * ky
+    R[1, 0] = c1 * kx * ky + s * kz
+    R[1, 1] = c + c1 * ky * ky
+    R[1, 2] = c1 * ky * kz - s * kx
+    R[2, 0] = c1 * kx * kz - s * ky
+    R[2, 1] = c1 * ky * kz + s * kx
+    R[2, 2] = c + c1 * kz * kz
+    return R
+
+
+@_jit
+def _whitening_rows(X, sig, pcov, has_pcov, R, t, fx, fy, w00, w10, w11
+                    ):  # pragma: no cover - compiled
+    # reloc.core.geometry._whitening at the pose (R, t): W = inverse lower Cholesky factor
+    # of sig^2 I + P R C R^T P^T (P the projection Jacobian at the camera-frame point)
+    for i in range(X.shape[0]):
+        s2 = sig[i] * sig[i]
+        if not has_pcov:
+            w00[i] = 1.0 / sig[i]
+            w10[i] = 0.0
+            w11[i] = 1.0 / sig[i]
+            continue
+        x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        if not z > 1e-6:
+            x, y, z = 0.0, 0.0, 1.0
+        iz = 1.0 / z
+        # rows of d(pixel) / d(world point): q0 = p0 R, q1 = p1 R
+        q0 = np.empty(3)
+        q1 = np.empty(3)
+        for k in range(3):
+            q0[k] = fx * iz * R[0, k] - fx * x * iz * iz * R[2, k]
+            q1[k] = fy * iz * R[1, k] - fy * y * iz * iz * R[2, k]
+        s00 = 0.0
+        s10 = 0.0
+        s11 = 0.0
+        for a in range(3):
+            c0 = 0.0
+            c1 = 0.0
+            for b in range(3):
+                c0 += pcov[i, a, b] * q0[b]
+                c1 += pcov[i, a, b] * q1[b]
+            s00 += q0[a] * c0
+            s10 += q1[a] * c0
+            s11 += q1[a] * c1
+        s00 += s2
+        s11 += s2
+        l00 = np.sqrt(s00)
+        l10 = s10 / l00
+        l11 = np.sqrt(s11 - l10 * l10)
+        w00[i] = 1.0 / l00
+        w10[i] = -l10 / (l00 * l11)
+        w11[i] = 1.0 / l11
+
+
+@_jit
+def _normal_equations(X, uv, w00, w10, w11, wts, use, R, t, fx, fy, cx, cy, delta, huber
+                      ):  # pragma: no cover - compiled
+    # sum over the used points in front of the camera of the (Huber-weighted, with huber)
+    # whitened Jacobian products J^T J, J^T r and r^T r (weights wts only), and their count
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    j0 = np.empty(6)
+    j1 = np.empty(6)
+    rss = 0.0
+    n_used = 0
+    for i in range(X.shape[0]):
+        if not use[i]:
+            continue
+        x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        if not z > 1e-6:
+            continue
+        n_used += 1
+        iz = 1.0 / z
+        r0 = fx * x / z + cx - uv[i, 0]
+        r1 = fy * y / z + cy - uv[i, 1]
+        ru0 = w00[i] * r0
+        ru1 = w10[i] * r0 + w11[i] * r1
+        # rows p of d(pixel)/dX: d/dv = p, d/dw = X x p
+        p00, p02 = fx * iz, -fx * x * iz * iz
+        p11, p12 = fy * iz, -fy * y * iz * iz
+        a0 = y * p02
+        a1 = z * p00 - x * p02
+        a2 = -y * p00
+        b0 = y * p12 - z * p11
+        b1 = -x * p12
+        b2 = x * p11
+        j0[0], j0[1], j0[2], j0[3], j0[4], j0[5] = a0, a1, a2, p00, 0.0, p02
+        j1[0], j1[1], j1[2], j1[3], j1[4], j1[5] = b0, b1, b2, 0.0, p11, p12
+        for k in range(6):
+            j1[k] = w10[i] * j0[k] + w11[i] * j1[k]
+            j0[k] = w00[i] * j0[k]
+        w = wts[i]
+        if huber:
+            e = np.sqrt(ru0 * ru0 + ru1 * ru1)
+            w *= 1.0 if e <= delta else delta / max(e, 1e-12)
+        rss += wts[i] * (ru0 * ru0 + ru1 * ru1)
+        for a in range(6):
+            g[a] += w * (j0[a] * ru0 + j1[a] * ru1)
+            for b in range(a, 6):
+                H[a, b] += w * (j0[a] * j0[b] + j1[a] * j1[b])
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    return H, g, rss, n_used
+
+
+@_jit
+def refine_pose(X, uv, sig, wts, pcov, has_pcov, R, t, fx, fy, cx, cy, chi2, rounds,
+                iterations, inl, info):  # pragma: no cover - compiled
+    # reloc.core.geometry.refine_pose (its numpy twin): rounds of whitening at the round's
+    # pose, Gauss-Newton steps on the inliers, re-classification; the pose, the inliers
+    # (in inl) and the information matrix of the final inliers (in info) with the
+    # residuals' reduced chi-square scale
+    R = R.copy()
+    t = t.copy()
+    n = X.shape[0]
+    delta = np.sqrt(chi2)
+    w00 = np.empty(n)
+    w10 = np.empty(n)
+    w11 = np.empty(n)
+    for i in range(n):
+        inl[i] = True
+    for _ in range(rounds):
+        _whitening_rows(X, sig, pcov, has_pcov, R, t, fx, fy, w00, w10, w11)
+        converged = False
+        for _ in range(iterations):
+            H, g, _, n_used = _normal_equations(X, uv, w00, w10, w11, wts, inl, R, t, fx, fy,
+                                                cx, cy, delta, True)
+            if n_used < 4:
+                break
+            for a in range(6):
+                H[a, a] += 1e-9
+            try:
+                step = -np.linalg.solve(H, g)
+            except Exception:  # noqa: BLE001 - singular: stop, as the twin does
+                break
+            dR = _rotation_of(step[:3])
+            R = dR @ R
+            t = dR @ t + step[3:]
+            if np.abs(step).max() < 1e-7:
+                converged = True
+                break
+        settled = converged
+        n_inl = 0
+        for i in range(n):
+            x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+            y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+            z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+            new = False
+            if z > 1e-6:
+                r0 = fx * x / z + cx - uv[i, 0]
+                r1 = fy * y / z + cy - uv[i, 1]
+                new = (r0 * r0 + r1 * r1) / (sig[i] * sig[i]) <= chi2
+            if new != inl[i]:
+                settled = False
+            inl[i] = new
+            n_inl += new
+        if settled or n_inl < 4:
+            break
+    _whitening_rows(X, sig, pcov, has_pcov, R, t, fx, fy, w00, w10, w11)
+    H, _, rss, n_used = _normal_equations(X, uv, w00, w10, w11, wts, inl, R, t, fx, fy, cx,
+                                          cy, delta, False)
+    for a in range(6):
+        for b in range(6):
+            info[a, b] = H[a, b]
+    return R, t, rss

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from reloc.core import kernels
+
 # ----------------------------------------------------------------------- rotations
 # (no scipy here: the build workers import this module, and scipy costs them ~0.3 s)
 
@@ -315,15 +317,6 @@ def solve_pnp(
     return PnPResult(R, t, inl, float(np.sqrt(np.mean(err**2))))
 
 
-def _skew(X: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) cross-product matrices [X]_x of the rows of X (N, 3)."""
-    S = np.zeros((len(X), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -X[:, 2], X[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = X[:, 2], -X[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -X[:, 1], X[:, 0]
-    return S
-
-
 @dataclass
 class RefinedPose:
     """A refined cam_from_world pose, its inlier mask and its uncertainty.
@@ -395,45 +388,83 @@ CHI2_3DOF_95 = 7.815  # the 95 % quantile of chi-square with 3 degrees of freedo
 DEPTH_NOISE_PER_M = 0.0015
 
 
-def depth_point_cov_world(points_cam: np.ndarray, sigma_px: np.ndarray, fx: float, fy: float,
+def depth_point_cov_world(points_cam: np.ndarray, sigma_px: np.ndarray | float,
+                          fx: np.ndarray | float, fy: np.ndarray | float,
                           R_world_cam: np.ndarray, *,
                           depth_noise_per_m: float = DEPTH_NOISE_PER_M) -> np.ndarray:
     """(N, 3, 3) covariance (m^2, world frame) of 3D points back-projected from depth:
     points_cam (N, 3) in the frame of the camera that measured them (rotations
-    R_world_cam (N, 3, 3) or (3, 3)), a depth error sigma_z = k z^2 along the pixel's ray
-    (X = z (x_n, y_n, 1), so dX = (X / z) dz) and the keypoint's pixel error sigma_px
-    (N,) across it (z sigma_px / f)."""
+    R_world_cam (N, 3, 3) or (3, 3); focal lengths fx, fy scalars or (N,)), a depth error
+    sigma_z = k z^2 along the pixel's ray (X = z (x_n, y_n, 1), so dX = (X / z) dz) and
+    the keypoint's pixel error sigma_px (N,) across it (z sigma_px / f)."""
     Xc = np.asarray(points_cam, np.float64).reshape(-1, 3)
     z = Xc[:, 2]
-    sig = np.broadcast_to(np.asarray(sigma_px, np.float64), z.shape)
-    ray = Xc / z[:, None]
-    cov = (depth_noise_per_m * z * z)[:, None, None] ** 2 * (ray[:, :, None] * ray[:, None, :])
-    cov[:, 0, 0] += (z * sig / fx) ** 2
-    cov[:, 1, 1] += (z * sig / fy) ** 2
+    sig = np.asarray(sigma_px, np.float64)
     R = np.asarray(R_world_cam, np.float64)
-    return R @ cov @ np.swapaxes(R, -1, -2)
+    # R cov R^T = (k z^2)^2 (R ray)(R ray)^T + (z s / fx)^2 c0 c0^T + (z s / fy)^2 c1 c1^T,
+    # with ray = X / z and c0, c1 the first two columns of R (the camera's x and y axes)
+    ray = Xc / z[:, None]
+    if R.ndim == 2:
+        ray_w, c0, c1 = ray @ R.T, R[None, :, 0], R[None, :, 1]
+    else:
+        ray_w = np.einsum("nij,nj->ni", R, ray)
+        c0, c1 = R[:, :, 0], R[:, :, 1]
+    a = (depth_noise_per_m * z * z) ** 2
+    b0 = (z * sig / np.asarray(fx, np.float64)) ** 2
+    b1 = (z * sig / np.asarray(fy, np.float64)) ** 2
+    return (_outer(a[:, None] * ray_w, ray_w) + _outer(b0[:, None] * c0, c0)
+            + _outer(b1[:, None] * c1, c1))
+
+
+def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) outer products of the rows of a and b (N, 3) (or (1, 3): broadcast)."""
+    return a[:, :, None] * b[:, None, :]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (N, 3) arrays (np.cross, without its overhead)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _projection_rows(Xc: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two rows, (n, 3) each, of d(pixel) / d(camera-frame point) of the pinhole
+    projection at Xc (n, 3)."""
+    iz = 1.0 / Xc[:, 2]
+    p0 = np.zeros_like(Xc)
+    p1 = np.zeros_like(Xc)
+    p0[:, 0] = K[0, 0] * iz
+    p0[:, 2] = -K[0, 0] * Xc[:, 0] * iz * iz
+    p1[:, 1] = K[1, 1] * iz
+    p1[:, 2] = -K[1, 1] * Xc[:, 1] * iz * iz
+    return p0, p1
 
 
 def _projection_jacobian(Xc: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(n, 2, 3) d(pixel) / d(camera-frame point) of the pinhole projection."""
-    fx, fy = K[0, 0], K[1, 1]
-    iz = 1.0 / Xc[:, 2]
-    P = np.zeros((len(Xc), 2, 3))
-    P[:, 0, 0] = fx * iz
-    P[:, 0, 2] = -fx * Xc[:, 0] * iz * iz
-    P[:, 1, 1] = fy * iz
-    P[:, 1, 2] = -fy * Xc[:, 1] * iz * iz
-    return P
+    return np.stack(_projection_rows(Xc, K), axis=1)
 
 
 def _jacobian(Xu: np.ndarray, W: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(2n, 6) d(whitened residual) / d(w, v) at camera-frame points Xu (n, 3), with the
     residuals' whitening matrices W (n, 2, 2), for X_cam' = exp(w) X_cam + v."""
-    P = _projection_jacobian(Xu, K)
+    p0, p1 = _projection_rows(Xu, K)
+    # for a row p of d(pixel)/dX: d/dv = p and d/dw = -p [X]_x = X x p
+    j0 = np.concatenate([_cross(Xu, p0), p0], axis=1)
+    j1 = np.concatenate([_cross(Xu, p1), p1], axis=1)
     J = np.empty((len(Xu), 2, 6))
-    J[:, :, 3:] = P
-    J[:, :, :3] = -P @ _skew(Xu)  # d(exp(w) X)/dw = -[X]_x
-    return (W @ J).reshape(-1, 6)
+    J[:, 0] = W[:, 0, 0, None] * j0 + W[:, 0, 1, None] * j1
+    J[:, 1] = W[:, 1, 0, None] * j0 + W[:, 1, 1, None] * j1
+    return J.reshape(-1, 6)
+
+
+def _whiten(W: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(n, 2) whitened residuals W r of pixel residuals r (n, 2)."""
+    return np.stack([W[:, 0, 0] * r[:, 0] + W[:, 0, 1] * r[:, 1],
+                     W[:, 1, 0] * r[:, 0] + W[:, 1, 1] * r[:, 1]], axis=1)
 
 
 def _pixel_residuals(X: np.ndarray, uv: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -453,17 +484,26 @@ def _whitening(Xc: np.ndarray, sig: np.ndarray, point_cov: np.ndarray | None, R:
                K: np.ndarray) -> np.ndarray:
     """(N, 2, 2) W with W^T W = S^-1, S the covariance of a point's pixel residual: the
     keypoint's sigma_px^2 I plus, with ``point_cov`` (N, 3, 3, world frame), the map
-    point's uncertainty projected into the image at camera-frame positions Xc."""
+    point's uncertainty projected into the image at camera-frame positions Xc. W is the
+    inverse of S's lower Cholesky factor."""
     n = len(Xc)
+    W = np.zeros((n, 2, 2))
     if point_cov is None:
-        W = np.zeros((n, 2, 2))
         W[:, 0, 0] = W[:, 1, 1] = 1.0 / sig
         return W
-    P = _projection_jacobian(np.where(Xc[:, 2:3] > 1e-6, Xc, [0.0, 0.0, 1.0]), K) @ R
-    S = P @ point_cov @ np.swapaxes(P, 1, 2)
-    S[:, 0, 0] += sig ** 2
-    S[:, 1, 1] += sig ** 2
-    return np.linalg.inv(np.linalg.cholesky(S))
+    p0, p1 = _projection_rows(np.where(Xc[:, 2:3] > 1e-6, Xc, [0.0, 0.0, 1.0]), K)
+    q0, q1 = p0 @ R, p1 @ R  # rows of d(pixel) / d(world point)
+    c0 = np.einsum("nij,nj->ni", point_cov, q0)
+    s00 = np.einsum("ni,ni->n", q0, c0) + sig ** 2
+    s10 = np.einsum("ni,ni->n", q1, c0)
+    s11 = np.einsum("ni,nij,nj->n", q1, point_cov, q1) + sig ** 2
+    l00 = np.sqrt(s00)
+    l10 = s10 / l00
+    l11 = np.sqrt(s11 - l10 * l10)
+    W[:, 0, 0] = 1.0 / l00
+    W[:, 1, 0] = -l10 / (l00 * l11)
+    W[:, 1, 1] = 1.0 / l11
+    return W
 
 
 def _gauss_newton(X: np.ndarray, uv: np.ndarray, W: np.ndarray, wts: np.ndarray,
@@ -478,7 +518,7 @@ def _gauss_newton(X: np.ndarray, uv: np.ndarray, W: np.ndarray, wts: np.ndarray,
         if ok.sum() < 4:
             break
         Xu, Wu = Xc[ok], W[ok]
-        ru = (Wu @ r[ok][:, :, None])[:, :, 0]
+        ru = _whiten(Wu, r[ok])
         J = _jacobian(Xu, Wu, K)
         e = np.linalg.norm(ru, axis=1)
         w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-12)) * wts[ok]
@@ -530,6 +570,12 @@ def refine_pose(
             else np.asarray(point_cov_world, np.float64).reshape(-1, 3, 3))
     R = np.asarray(R_cam_world, np.float64).copy()
     t = np.asarray(t_cam_world, np.float64).reshape(3).copy()
+    if kernels.enabled():  # the same loop compiled (kernels.refine_pose)
+        R, t, inl, info, rss = kernels.refine_pose(X, uv, sig, wts, pcov, R, t, K, chi2,
+                                                   rounds, iterations)
+        cov = (_scaled_inverse(info, rss, float(wts[inl].sum())) if inl.sum() >= 4
+               else np.full((6, 6), np.inf))
+        return RefinedPose(R, t, inl, cov)
     delta = np.sqrt(chi2)
     inl = np.ones(len(X), bool)
     for _ in range(rounds):
@@ -584,9 +630,16 @@ def _covariance(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, pcov: np.ndarray
     W = _whitening(Xc, sig[use], None if pcov is None else pcov[use], R, K)
     J = _jacobian(Xc, W, K)
     info = J.T @ (J * np.repeat(wts[use], 2)[:, None])
-    rw = (W @ r[:, :, None])[:, :, 0]
-    dof = max(2 * float(wts[use].sum()) - 6, 1.0)
-    scale = float((wts[use] * (rw ** 2).sum(axis=1)).sum()) / dof
+    rw = _whiten(W, r)
+    return _scaled_inverse(info, float((wts[use] * (rw ** 2).sum(axis=1)).sum()),
+                           float(wts[use].sum()))
+
+
+def _scaled_inverse(info: np.ndarray, rss: float, weight_sum: float) -> np.ndarray:
+    """The covariance: the inverse information matrix times the reduced chi-square of
+    the residuals (weighted sum of squares rss over 2 * weight_sum - 6 degrees of
+    freedom); inf when the information is singular."""
+    scale = rss / max(2 * weight_sum - 6, 1.0)
     try:
         return np.linalg.inv(info) * scale
     except np.linalg.LinAlgError:

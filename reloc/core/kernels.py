@@ -230,3 +230,27 @@ def frame_votes(dist: np.ndarray, rows: np.ndarray, offsets: np.ndarray, n_frame
                             np.ascontiguousarray(offsets, np.int64), int(n_frames),
                             float(ratio), int(max_distance), votes)
     return votes
+
+
+def refine_pose(X: np.ndarray, uv: np.ndarray, sig: np.ndarray, wts: np.ndarray,
+                point_cov: np.ndarray | None, R_cam_world: np.ndarray, t_cam_world: np.ndarray,
+                K: np.ndarray, chi2: float, rounds: int, iterations: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """``reloc.core.geometry.refine_pose`` (its numpy twin) in one call: points X (N, 3)
+    world, undistorted pixels uv (N, 2), sigmas and weights (N,), map point covariances
+    (N, 3, 3) or None. Returns (R_cam_world, t_cam_world, inliers (N,) bool, the
+    information matrix (6, 6) of the inliers' whitened residuals, their weighted sum of
+    squared whitened residuals)."""
+    n = len(X)
+    inl = np.empty(n, np.bool_)
+    info = np.empty((6, 6))
+    has = point_cov is not None
+    pcov = np.ascontiguousarray(point_cov, np.float64) if has else np.zeros((1, 3, 3))
+    R, t, rss = _compiled().refine_pose(
+        np.ascontiguousarray(X, np.float64), np.ascontiguousarray(uv, np.float64),
+        np.ascontiguousarray(sig, np.float64), np.ascontiguousarray(wts, np.float64), pcov,
+        has, np.ascontiguousarray(R_cam_world, np.float64),
+        np.ascontiguousarray(t_cam_world, np.float64).reshape(3), float(K[0, 0]),
+        float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(chi2), int(rounds),
+        int(iterations), inl, info)
+    return R, t, inl, info, float(rss)

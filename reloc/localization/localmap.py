@@ -380,21 +380,19 @@ def map_point_cov(data: MapData, rows: np.ndarray, depth_noise_per_m: float) -> 
     rows = np.asarray(rows, np.int64)
     frame = np.searchsorted(np.asarray(data.feature_offsets), rows, side="right") - 1
     uniq, inv = np.unique(frame, return_inverse=True)
+    poses = np.asarray(data.frames.t_world_cam[uniq], np.float64)  # (one read of each)
+    recording = np.asarray(data.frames.recording[uniq])
     R_wc = np.empty((len(uniq), 3, 3))
     f_xy = np.empty((len(uniq), 2))
-    for i, f in enumerate(uniq):
-        R_wc[i] = cam_from_world(np.asarray(data.frames.t_world_cam[f], np.float64))[0].T
-        K = data.frame_camera(int(f)).K
+    for i in range(len(uniq)):
+        R_wc[i] = cam_from_world(poses[i])[0].T
+        K = data.recordings[int(recording[i])].camera.K
         f_xy[i] = K[0, 0], K[1, 1]
     octave, _ = data.features.octave_angle(rows)
     sigma = data.orb_config.scale_factor ** octave.astype(np.float64)
     pc = np.asarray(data.features.points_cam[rows], np.float64)
-    out = np.empty((len(rows), 3, 3))
-    for i in range(len(uniq)):
-        sel = inv == i
-        out[sel] = depth_point_cov_world(pc[sel], sigma[sel], f_xy[i, 0], f_xy[i, 1], R_wc[i],
-                                         depth_noise_per_m=depth_noise_per_m)
-    return out
+    return depth_point_cov_world(pc, sigma, f_xy[inv, 0], f_xy[inv, 1], R_wc[inv],
+                                 depth_noise_per_m=depth_noise_per_m)
 
 
 def verify(
