@@ -626,13 +626,17 @@ def libraries(results: Results) -> tuple[str, list[str]]:
          f"{lib['import_cost'][spatial]['added_s']:.2f} s of imports)"],
         ["PnP's least-squares step (Gauss-Newton) / `cv2.solvePnPRefineLM`", "", "",
          "replaced by OpenCV (the same pose to 0.001 mm, faster)"],
-        ["robust pose refinement (Huber, sigma per level) / OpenCV LM, PoseLib",
-         f"{first(fm, 'reloc refine_pose'):.2f} / {first(fm, 'OpenCV'):.2f} / "
+        ["robust pose refinement (Huber, noise model; numba / numpy twin) / OpenCV LM, "
+         "PoseLib",
+         f"{first(fm, 'reloc refine_pose (Huber'):.2f} / "
+         f"{first(fm, 'reloc refine_pose (numpy'):.2f} / {first(fm, 'OpenCV'):.2f} / "
          f"{first(fm, 'PoseLib'):.2f} ms per call",
          both("PnP/refine: reloc's GN over OpenCV (numba elsewhere)") + " (OpenCV), "
          + both("PnP/refine: reloc's GN over PoseLib (numba elsewhere)") + " (PoseLib)",
-         "kept for now (numpy; its compiled twin is gone): the libraries are faster and as "
-         "accurate; the covariance work of the next issue decides"],
+         "kept, compiled: neither library weighs a residual by its own 2 × 2 covariance (the "
+         "map point's depth noise; they ignore it here), and the covariance needs our "
+         "Jacobian anyway. Under 1.2× end to end, but the 30 ms query target holds only "
+         "with it"],
         ["block checksum mul64-v1 / xxh3-64 / crc32c",
          f"{ck['mul64-v1, numba']['MB_per_s']:,.0f} / "
          f"{ck['xxh3_64 per block (seed = block)']['MB_per_s']:,.0f} / "

@@ -178,6 +178,8 @@ class Tracker:
         self.localizer = localizer
         self.config = config or TrackConfig()
         self._frame_searches: dict[int, ProjectionSearch] = {}  # map side per mapped frame
+        self._frame_point_covs: dict[int, np.ndarray | None] = {}  # noise model per frame
+        self._offsets = np.asarray(localizer.data.feature_offsets, np.int64)
         self.reset()
 
     def reset(self) -> None:
@@ -342,7 +344,7 @@ class Tracker:
             ref = refine_pose(data.features.points_world[use[:, 1]],
                               feats.undist[use[:, 0]], K, R, t,
                               sigma_px=sigma[use[:, 0]], chi2=chi2, rounds=cfg.refine_rounds,
-                              point_cov_world=loc.point_cov(use[:, 1]))
+                              point_cov_world=self._point_cov(use[:, 1]))
             R, t = ref.R_cam_world, ref.t_cam_world
             inl = ref.inliers if use is pairs else np.zeros(len(pairs), bool)
         assert ref is not None
@@ -364,6 +366,27 @@ class Tracker:
         while len(cache) > FRAME_CACHE:
             cache.pop(next(iter(cache)))
         return ProjectionSearch.concatenate(parts, feats)
+
+    def _point_cov(self, rows: np.ndarray) -> np.ndarray | None:
+        """``Localizer.point_cov`` of map rows, from the covariances of each mapped frame's
+        points, computed once per frame and kept while its points are
+        (``_projection_search``)."""
+        loc, cache, off = self.localizer, self._frame_point_covs, self._offsets
+        frame = np.searchsorted(off, rows, side="right") - 1
+        out = None
+        for f in np.unique(frame).tolist():
+            if f not in cache:
+                cache[f] = loc.point_cov(np.arange(off[f], off[f + 1]))
+            cov = cache[f]
+            if cov is None:
+                return None
+            if out is None:
+                out = np.empty((len(rows), 3, 3))
+            sel = frame == f
+            out[sel] = cov[rows[sel] - off[f]]
+        while len(cache) > FRAME_CACHE:
+            cache.pop(next(iter(cache)))
+        return out
 
     def _accepted(self, att: _Attempt) -> bool:
         return (att.n_inliers >= self.config.min_inliers
