@@ -159,6 +159,26 @@ def map_specs(data: Path, protocols: list[str], workdir: Path) -> list[dict[str,
     return specs
 
 
+def kitchen_groundtruth_std_m(data: Path) -> float:
+    """The 7-Scenes ground truths' own error (m, each axis): KinectFusion's and the SfM
+    pseudo ground truth's camera centres of the shared frames compared
+    (``metrics.groundtruth_disagreement_std_m``: rigidly aligned, half the variance each).
+    The calibration of the 7-Scenes rows allows for it, against either ground truth."""
+    from reloc.evaluation.metrics import groundtruth_disagreement_std_m
+    from reloc.io.layouts import open_recording
+    from reloc.io.posefiles import pose_recording
+
+    seq = open_recording(recording_dir(data, KITCHEN))
+    sfm = pose_recording(seq, recording_dir(data, KITCHEN).parent / SFM_POSES,
+                         nearest_fallback=False)
+    nan = np.full(3, np.nan)
+
+    def centres(frames: list) -> np.ndarray:
+        return np.array([nan if f.t_world_cam is None else np.asarray(f.t_world_cam)[:3]
+                         for f in frames])
+    return groundtruth_disagreement_std_m(centres(seq.frames), centres(sfm.frames))
+
+
 def ensure_map(spec: dict[str, Any], data: Path, workdir: Path, orb) -> Path:
     """Build (or reuse from an earlier run with the same settings) the map of a spec."""
     from reloc.build.builder import build_map
@@ -192,7 +212,7 @@ def _row(summary: dict[str, Any], protocol: str, sequence: str, mode: str) -> di
         "median_deg": re_["median"], "p90_deg": re_["p90"], "max_deg": re_["max"],
         "false_accepts": s["n_false_accepts_queries"],
         "worse_5cm_5deg": s.get("n_accepted_worse_5cm_5deg"),
-        "inside_95": cal.get("inside_95"),
+        "inside_95": cal.get("inside_95"), "groundtruth_std_m": cal.get("groundtruth_std_m"),
         "recall_at_1": s["recall_at_1"], "ceiling": ov.get("n_with_overlapping_view"),
         "latency_median_ms": s["latency_ms"]["median"], "latency_p95_ms": s["latency_ms"]["p95"],
         "negatives": (s["negatives"] or {}).get("n"),
@@ -274,10 +294,15 @@ def main(argv: list[str] | None = None) -> None:
                   + (f", negatives {res.summary['negatives']['n_accepted']}/"
                      f"{res.summary['negatives']['n']}" if res.summary["negatives"] else ""),
                   flush=True)
+    gt_std = {name: LocalizeConfig(**overrides).map_pose_std_m for name in (FR1, FR3)}
+    if any(s["sequence"] in (KITCHEN, KITCHEN_SFM) for s in specs):
+        gt_std[KITCHEN] = gt_std[KITCHEN_SFM] = kitchen_groundtruth_std_m(args.data)
+        print(f"7-Scenes: the two ground truths give each an error of "
+              f"{gt_std[KITCHEN] * 1000:.1f} mm per axis", flush=True)
     for key, acc in per_query.items():
         protocol, sequence, mode = key.split("/")
         summary = summarize_records(acc["queries"], acc["negatives"],
-                                    groundtruth_std_m=LocalizeConfig(**overrides).map_pose_std_m)
+                                    groundtruth_std_m=gt_std[sequence])
         rows.append(_row(summary, protocol, sequence, mode))
     for protocol in sorted({s["protocol"] for s in specs}):
         for name in (FR1, FR3, KITCHEN, KITCHEN_SFM):

@@ -88,6 +88,10 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
               help="Score against this pose file instead of the folder's own ground truth: a "
               "TUM trajectory or a names list (name qw qx qy qz tx ty tz [f], world to camera, "
               "e.g. the 7-Scenes SfM pseudo ground truth), frames matched by name stem.")
+@click.option("--groundtruth-std-m", type=FiniteFloatRange(min=0.0), default=None,
+              metavar="M", help="The ground truth's own position error (m, each axis) that "
+              "the covariance calibration allows for [default: the map pose error the covariance "
+              "assumes].")
 @query_camera_option
 @click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
               default=None, help="Association tolerance in seconds [default: the map's].")
@@ -101,7 +105,7 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @query_scheduler_option
 @verbosity_options
 def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, groundtruth_file,
-                 camera, max_dt, as_json, no_plots, overwrite, jobs, scheduler, **kwargs):
+                 groundtruth_std_m, camera, max_dt, as_json, no_plots, overwrite, jobs, scheduler, **kwargs):
     """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
     frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
     from reloc.core.camera import resolve_camera
@@ -120,7 +124,7 @@ def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, gr
         result = evaluate(sequence_dir, map_path, config=config, every=every, limit=limit,
                           negatives_dir=negatives_dir, progress=wrap, max_dt_s=max_dt,
                           camera=cam, jobs=jobs, client=client,
-                          groundtruth=groundtruth_file)
+                          groundtruth=groundtruth_file, groundtruth_std_m=groundtruth_std_m)
     write_report(result, output, overwrite=overwrite, plots=not no_plots)
     if as_json:
         click.echo(summary_json(result), nl=False)

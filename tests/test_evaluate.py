@@ -263,6 +263,16 @@ def test_cli_evaluate_fr3(tmp_path, fr3_dir, fr3_map):
     assert s2["n_queries"] == 2 and s2["queries"]["limit"] == 2
     assert not (out / "top_view.png").exists()
 
+    # --groundtruth-std-m: the calibration allows for that much ground-truth error (NEES
+    # falls as the allowance grows; the default is the map's assumed pose error)
+    assert s2["calibration"]["groundtruth_std_m"] == pytest.approx(0.006)
+    res = CliRunner().invoke(cli, [*args, "--overwrite", "--groundtruth-std-m", "0.05"])
+    assert res.exit_code == 0, res.output
+    s3 = json.loads(res.stdout)
+    assert s3["calibration"]["groundtruth_std_m"] == 0.05
+    assert s3["calibration"]["nees_median"] < s2["calibration"]["nees_median"]
+    assert s3["trans_err_m"] == s2["trans_err_m"]  # (the answers are the same)
+
 
 # ------------------------------------------------------------------- negatives
 

@@ -128,3 +128,26 @@ def test_summarize_queries_length_mismatch():
     with pytest.raises(ValueError):
         metrics.summarize_queries(localized=[True], trans_err_m=[0.0, 1.0], rot_err_deg=[0.0],
                                   recall_hit=[True], timings_ms=[{}])
+
+
+def test_groundtruth_disagreement_measures_each_ground_truths_error():
+    """Two ground truths of one trajectory, in different world frames (rotated 40 degrees
+    and moved 3 m), each with 1 cm of independent noise per axis: the disagreement gives
+    1 cm each (the world frames are aligned away); a 5 % scale error in one is not."""
+    from scipy.spatial.transform import Rotation
+
+    from reloc.evaluation.metrics import groundtruth_disagreement_std_m
+
+    rng = np.random.default_rng(3)
+    n = 400
+    path = np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)
+    R = Rotation.from_rotvec([0.2, -0.5, 0.5]).as_matrix()
+    a = path + rng.normal(0, 0.01, (n, 3))
+    b = (path + rng.normal(0, 0.01, (n, 3))) @ R.T + [3.0, -1.0, 0.5]
+    assert groundtruth_disagreement_std_m(a, b) == pytest.approx(0.01, rel=0.08)
+    scaled = groundtruth_disagreement_std_m(a, 1.05 * b)
+    assert scaled > 0.015  # (the scale error stays in the difference)
+    b[:5] = np.nan  # frames one of them does not pose are left out
+    assert groundtruth_disagreement_std_m(a, b) == pytest.approx(0.01, rel=0.08)
+    with pytest.raises(ValueError):
+        groundtruth_disagreement_std_m(a[:2], b[5:7])

@@ -553,6 +553,7 @@ def evaluate(
     jobs: int = 1,
     client: Any = None,
     groundtruth: str | Path | None = None,
+    groundtruth_std_m: float | None = None,
 ) -> EvaluationResult:
     """Localize the query frames of ``sequence_dir`` (and the negatives) and measure.
 
@@ -572,9 +573,15 @@ def evaluate(
     ``reloc.distributed.cluster``). groundtruth: a pose file (TUM trajectory or names list,
     ``reloc.io.posefiles``) the queries are scored against instead of the folder layout's
     ground truth; it also decides which frames have ground truth (``summary["groundtruth"]``
-    records it). Raises EvaluationError (or another RelocError) for bad input.
+    records it). groundtruth_std_m: the ground truth's own position error (m, each axis)
+    that the covariance calibration allows for (default: the map's,
+    ``LocalizeConfig.map_pose_std_m``; ``metrics.groundtruth_disagreement_std_m`` measures
+    it from a second ground truth). Raises EvaluationError (or another RelocError) for bad
+    input.
     """
     t_start = time.perf_counter()
+    if groundtruth_std_m is not None and not groundtruth_std_m >= 0:
+        raise ValueError("groundtruth_std_m must be >= 0 (or None)")
     if every < 1:
         raise ValueError("every must be >= 1")
     if jobs < 1:
@@ -641,7 +648,9 @@ def evaluate(
     negatives = records[len(frames):]
 
     summary = summarize_records(queries, None if neg_paths is None else negatives,
-                                groundtruth_std_m=localizer.config.map_pose_std_m)
+                                groundtruth_std_m=(localizer.config.map_pose_std_m
+                                                   if groundtruth_std_m is None
+                                                   else groundtruth_std_m))
     summary.update({
         "reloc_version": __version__,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

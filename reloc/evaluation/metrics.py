@@ -202,6 +202,28 @@ def normalized_position_errors(err_m: np.ndarray, cov_m2: np.ndarray,
     return out
 
 
+def groundtruth_disagreement_std_m(centres_a_m: np.ndarray, centres_b_m: np.ndarray) -> float:
+    """One ground truth's own position error (m, each axis), measured by a second ground
+    truth of the same frames: the RMS over frames and axes of the difference of their
+    camera centres (N, 3) after the rotation and translation that best align b to a
+    (Kabsch; the two may use different world frames), over sqrt(2), as for two that err
+    independently and alike. No scale is fitted: a map's depth fixes its scale, and a
+    ground truth of another scale is wrong by as much. Raises ValueError with fewer than 3
+    frames posed by both."""
+    a = np.asarray(centres_a_m, np.float64).reshape(-1, 3)
+    b = np.asarray(centres_b_m, np.float64).reshape(-1, 3)
+    ok = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
+    a, b = a[ok], b[ok]
+    if len(a) < 3:
+        raise ValueError("fewer than 3 frames posed by both ground truths")
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((a - ma).T @ (b - mb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt  # a - ma ~ R (b - mb)
+    resid = a - ma - (b - mb) @ R.T
+    return float(np.sqrt(np.mean(resid ** 2)) / np.sqrt(2.0))
+
+
 def calibration_stats(nees: np.ndarray, groundtruth_std_m: float) -> dict[str, Any]:
     """``summary.json``'s ``calibration``: of the localized queries with a covariance, the
     fraction whose position error lies inside the 95 % ellipsoid (``nees`` <= 7.815),
