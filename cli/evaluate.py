@@ -105,7 +105,8 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @query_scheduler_option
 @verbosity_options
 def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, groundtruth_file,
-                 groundtruth_std_m, camera, max_dt, as_json, no_plots, overwrite, jobs, scheduler, **kwargs):
+                 groundtruth_std_m, camera, max_dt, as_json, no_plots, overwrite, jobs,
+                 scheduler, **kwargs):
     """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
     frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
     from reloc.core.camera import resolve_camera
