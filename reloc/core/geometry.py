@@ -443,11 +443,6 @@ def _projection_rows(Xc: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndar
     return p0, p1
 
 
-def _projection_jacobian(Xc: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(n, 2, 3) d(pixel) / d(camera-frame point) of the pinhole projection."""
-    return np.stack(_projection_rows(Xc, K), axis=1)
-
-
 def _jacobian(Xu: np.ndarray, W: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(2n, 6) d(whitened residual) / d(w, v) at camera-frame points Xu (n, 3), with the
     residuals' whitening matrices W (n, 2, 2), for X_cam' = exp(w) X_cam + v."""

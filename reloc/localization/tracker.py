@@ -369,15 +369,13 @@ class Tracker:
 
     def _point_cov(self, rows: np.ndarray) -> np.ndarray | None:
         """``Localizer.point_cov`` of map rows, from the covariances of each mapped frame's
-        points, computed once per frame and kept while its points are
-        (``_projection_search``)."""
+        points, computed once per frame and kept for the FRAME_CACHE frames used last."""
         loc, cache, off = self.localizer, self._frame_point_covs, self._offsets
         frame = np.searchsorted(off, rows, side="right") - 1
         out = None
         for f in np.unique(frame).tolist():
-            if f not in cache:
-                cache[f] = loc.point_cov(np.arange(off[f], off[f + 1]))
-            cov = cache[f]
+            cov = cache.pop(f) if f in cache else loc.point_cov(np.arange(off[f], off[f + 1]))
+            cache[f] = cov  # (most recently used last)
             if cov is None:
                 return None
             if out is None:
