@@ -655,6 +655,25 @@ def libraries(results: Results) -> tuple[str, list[str]]:
     return table(header, rows) + extra, ["libraries"]
 
 
+def track(results: Results) -> tuple[str, list[str]]:
+    tr = results("track")
+    rows = []
+    for name, r in tr["recordings"].items():
+        one, two = r["one_core"], r["two_cores"]
+        reloc = one["relocalization_ms"]
+        rows.append([
+            name, str(one["n_frames"]), pct(one["posed_rate"]),
+            f"{one['ate_rmse_m'] * 100:.2f} cm", str(one["n_off_10cm_10deg"]),
+            f"{ms(one['tracked_ms']['median'])} ({ms(one['tracked_ms']['extract_median'])})",
+            ms(reloc["median"]), ratio(one["ratio"]), ratio(one["extract_share_of_relocalization"]),
+            f"{two['track_frames_per_s']:.1f} / {two['relocalization_only_frames_per_s']:.1f}"])
+    header = ["recording", "frames", "posed", "ATE (RMSE, no alignment)", "off > 10 cm / 10°",
+              "tracked frame, median ms (ORB extraction)", "relocalization, median ms",
+              "tracked / relocalization", "extraction / relocalization",
+              "frames/s, 2 cores: track / relocalization only"]
+    return table(header, rows), ["track"]
+
+
 TABLES: dict[str, Callable[[Results], tuple[str, list[str]]]] = {
     "readme-protocols": readme_protocols,
     "readme-speed": readme_speed,
@@ -680,6 +699,7 @@ TABLES: dict[str, Callable[[Results], tuple[str, list[str]]]] = {
     "distributed-query": distributed_query,
     "scaling-costs": scaling_costs,
     "example-report": example_report,
+    "track": track,
 }
 
 
