@@ -8,9 +8,11 @@ groundtruth.txt cut down to those frames.
 
 from __future__ import annotations
 
+import math
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -151,6 +153,20 @@ def assert_usage_error(result: Result, *fragments: str) -> str:
     err = assert_error(result, 2, *fragments)
     assert "Usage:" in err, err
     return err
+
+
+def same_answer(a: Any, b: Any, rel: float = 1e-9) -> bool:
+    """Whether two JSON answers are the same: equal keys, strings, counts and statuses,
+    floats equal to ``rel`` (the compiled refinement and its numpy twin, which a one-shot
+    ``reloc query`` uses, agree to rounding, not bit for bit)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_answer(a[k], b[k], rel) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same_answer(x, y, rel)
+                                        for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=rel, abs_tol=1e-12) or (a != a and b != b)
+    return a == b
 
 
 def fake_map_data(n_frames: int = 3, per_frame: int = 5, seed: int = 0):

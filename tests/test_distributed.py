@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, same_answer
 
 from reloc.build.builder import build_map, build_shards
 from reloc.evaluation.evaluator import evaluate
@@ -158,7 +158,7 @@ def test_query_on_workers_equals_the_local_answer(client, fr1_map, fr1_dir, tmp_
     jb = json.loads(res.stdout)
     jb["best_frame"].pop("shard")
     ja.pop("timings_ms"), jb.pop("timings_ms")
-    assert ja == jb
+    assert same_answer(ja, jb), (ja, jb)  # (the one-shot CLI refines in numpy: to rounding)
 
 
 def test_two_shards_on_workers_answer_from_the_right_shard(client, fr1_map, fr1_dir,
