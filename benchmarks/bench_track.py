@@ -5,12 +5,13 @@ For each shared recording (fr1_xyz: 266 frames at ~10 Hz; fr3_teddy: 100 at ~15 
 of every 10th frame (``--stride 10``) is built, then:
 
 1. one core (this process pinned to one CPU, ``LocalizeConfig(threads=1)``): every frame
-   in turn is tracked by ``reloc.Tracker`` and, right after, relocalized from scratch by
-   ``Localizer.localize`` (the same image; the tracker never sees that answer), so the two
-   medians share the machine's drift frame by frame. Ratio = median tracked-frame time /
-   median relocalization time (the target is <= 0.4); beside it the ORB extraction alone
-   (the map's settings, as both paths extract) as a share of the relocalization time, and
-   the relocalization's stages. Image reading is outside both.
+   in turn is tracked by ``reloc.Tracker`` (tracked frames by OpenCV's detector, the
+   default), tracked again by a second Tracker that uses the map's own detector, and
+   relocalized from scratch by ``Localizer.localize`` (the same image; the trackers never
+   see that answer), so the medians share the machine's drift frame by frame. Ratio =
+   median tracked-frame time / median relocalization time (the target is <= 0.4), for
+   each tracker; beside it the tracked frames' ORB extraction as a share of the
+   relocalization time, and the relocalization's stages. Image reading is outside both.
 2. two cores (a new process on CPUs 0-1, default settings): ``reloc track SEQ --map MAP``
    (its ``summary.json``: frames per second over the frame loop, image reading and the
    output included; ATE, frames posed), and beside it a relocalization-only loop in
@@ -78,7 +79,7 @@ def one_core(seq: Path, map_path: Path) -> dict:
     """Track every frame and relocalize it too, in turn, on one CPU (see the docstring)."""
     from reloc.io.streams import open_stream
     from reloc.localization.localize import LocalizeConfig, QueryInput, load_localizer
-    from reloc.localization.tracker import Tracker
+    from reloc.localization.tracker import TrackConfig, Tracker
 
     loc = load_localizer(map_path, LocalizeConfig(threads=1))
     stream = open_stream(seq, expected_size=(loc.camera.width, loc.camera.height))
@@ -86,11 +87,14 @@ def one_core(seq: Path, map_path: Path) -> dict:
     for f in frames[:WARMUP]:
         loc.localize(QueryInput(f.image))
     tracker = Tracker(loc)
+    other = Tracker(loc, TrackConfig(detector=None))  # tracked frames by the map's detector
     track_ms: dict[str, list[float]] = {"tracked": [], "relocalized": [], "lost": []}
     reloc_ms: list[float] = []
-    extract_ms: list[float] = []  # of the tracked frames (the map's ORB settings)
+    extract_ms: list[float] = []  # of the tracked frames (the tracker's detector)
+    other_ms: dict[str, list[float]] = {"tracked": [], "extract": []}
     reloc_stages: dict[str, list[float]] = {}
     records = []
+    other_records = []
     n_reloc_ok = 0
     for f in frames:
         q = QueryInput(f.image, name=f.name, timestamp_s=f.timestamp_s,
@@ -100,6 +104,14 @@ def one_core(seq: Path, map_path: Path) -> dict:
         track_ms[out.status].append((time.perf_counter() - t0) * 1e3)
         if out.status == "tracked":
             extract_ms.append(out.timings_ms["extract"])
+        t0 = time.perf_counter()
+        o = other.track(q)
+        if o.status == "tracked":
+            other_ms["tracked"].append((time.perf_counter() - t0) * 1e3)
+            other_ms["extract"].append(o.timings_ms["extract"])
+        other_records.append({"status": o.status, "timestamp_s": o.timestamp_s,
+                              "t_world_cam": o.t_world_cam, "gt_t_world_cam": f.gt_t_world_cam,
+                              "total_ms": o.timings_ms["total"]})
         t0 = time.perf_counter()
         res = loc.localize(QueryInput(f.image))
         reloc_ms.append((time.perf_counter() - t0) * 1e3)
@@ -112,8 +124,10 @@ def one_core(seq: Path, map_path: Path) -> dict:
     from reloc.evaluation.tracking import tracking_summary
 
     s = tracking_summary(records)
+    so = tracking_summary(other_records)
     tracked, reloc = median(track_ms["tracked"]), median(reloc_ms)
     return {
+        "detector": tracker.config.detector,
         "n_frames": len(frames), "n_tracked": s["n_tracked"],
         "n_relocalized": s["n_relocalized"], "n_lost": s["n_lost"],
         "posed_rate": s["posed_rate"],
@@ -129,6 +143,13 @@ def one_core(seq: Path, map_path: Path) -> dict:
                               "stages_median": {k: median(v) for k, v in reloc_stages.items()}},
         "extract_share_of_relocalization": median(extract_ms) / reloc,
         "ratio": tracked / reloc,
+        "map_detector": {  # the same frames tracked with the map's own detector, same run
+            "posed_rate": so["posed_rate"],
+            "ate_rmse_m": so["ate_m"]["rmse"] if so.get("ate_m") else None,
+            "n_off_10cm_10deg": so.get("n_off_10cm_10deg"),
+            "tracked_ms_median": median(other_ms["tracked"]),
+            "extract_median": median(other_ms["extract"]),
+            "ratio": median(other_ms["tracked"]) / reloc},
     }
 
 
@@ -184,6 +205,9 @@ def main() -> None:
                      "tracked ms": a["tracked_ms"]["median"],
                      "of which extract": a["tracked_ms"]["extract_median"],
                      "reloc ms": a["relocalization_ms"]["median"], "ratio": a["ratio"],
+                     "map's detector: tracked ms": a["map_detector"]["tracked_ms_median"],
+                     "ratio ": a["map_detector"]["ratio"],
+                     "ATE cm ": 100 * (a["map_detector"]["ate_rmse_m"] or float("nan")),
                      "track fps (2 cores)": b["track_frames_per_s"],
                      "reloc-only fps (2 cores)": b["relocalization_only_frames_per_s"],
                      "track posed % (2 cores)": 100 * b["track_posed_rate"]})

@@ -661,16 +661,24 @@ def track(results: Results) -> tuple[str, list[str]]:
     for name, r in tr["recordings"].items():
         one, two = r["one_core"], r["two_cores"]
         reloc = one["relocalization_ms"]
-        rows.append([
-            name, str(one["n_frames"]), pct(one["posed_rate"]),
-            f"{one['ate_rmse_m'] * 100:.2f} cm", str(one["n_off_10cm_10deg"]),
-            f"{ms(one['tracked_ms']['median'])} ({ms(one['tracked_ms']['extract_median'])})",
-            ms(reloc["median"]), ratio(one["ratio"]), ratio(one["extract_share_of_relocalization"]),
-            f"{two['track_frames_per_s']:.1f} / {two['relocalization_only_frames_per_s']:.1f}"])
-    header = ["recording", "frames", "posed", "ATE (RMSE, no alignment)", "off > 10 cm / 10°",
+        for label, d in (("OpenCV's (default)", {
+                "posed_rate": one["posed_rate"], "ate_rmse_m": one["ate_rmse_m"],
+                "n_off_10cm_10deg": one["n_off_10cm_10deg"],
+                "tracked_ms_median": one["tracked_ms"]["median"],
+                "extract_median": one["tracked_ms"]["extract_median"], "ratio": one["ratio"]}),
+                ("the map's (grid)", one["map_detector"])):
+            first = label.startswith("OpenCV")
+            rows.append([
+                name if first else "", label, str(one["n_frames"]), pct(d["posed_rate"]),
+                f"{d['ate_rmse_m'] * 100:.2f} cm", str(d["n_off_10cm_10deg"]),
+                f"{ms(d['tracked_ms_median'])} ({ms(d['extract_median'])})",
+                ms(reloc["median"]) if first else "", ratio(d["ratio"]),
+                (f"{two['track_frames_per_s']:.1f} / "
+                 f"{two['relocalization_only_frames_per_s']:.1f}") if first else ""])
+    header = ["recording", "detector of tracked frames", "frames", "posed",
+              "ATE (RMSE, no alignment)", "off > 10 cm / 10°",
               "tracked frame, median ms (ORB extraction)", "relocalization, median ms",
-              "tracked / relocalization", "extraction / relocalization",
-              "frames/s, 2 cores: track / relocalization only"]
+              "tracked / relocalization", "frames/s, 2 cores: track / relocalization only"]
     return table(header, rows), ["track"]
 
 

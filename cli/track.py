@@ -75,12 +75,15 @@ def format_track_summary(s: dict, out_dir: Path | None = None) -> str:
 @matching_options
 @click.option("--track-min-inliers", type=click.IntRange(min=6), default=30, show_default=True,
               help="Distinct inlier keypoints to accept a tracked pose.")
+@click.option("--track-detector", type=click.Choice(["opencv", "map"]), default="opencv",
+              show_default=True, help="ORB detector of tracked frames: OpenCV's (about half "
+              "the cost) or the map's own; relocalized frames always extract as the map did.")
 @click.option("--json", "as_json", is_flag=True,
               help="Print summary.json to stdout instead of the table.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @verbosity_options
 def track_cmd(source, map_path, output, topic, depth_topic, groundtruth, fps, start_s, limit,
-              camera, track_min_inliers, as_json, overwrite, **kwargs):
+              camera, track_min_inliers, track_detector, as_json, overwrite, **kwargs):
     """Track SOURCE frame by frame against a map: a TUM / 7-Scenes / ScanNet folder, a
     folder of images, a video file, or a ROS 1 / ROS 2 bag. Writes OUT_DIR/trajectory.txt
     (TUM), frames.jsonl and summary.json."""
@@ -107,14 +110,16 @@ def track_cmd(source, map_path, output, topic, depth_topic, groundtruth, fps, st
                          fps=fps, start_s=start_s, groundtruth=groundtruth,
                          max_dt_s=localizer.data.max_dt_s)
     # a tracked pose passes the same covariance gate as a relocalized one
-    tracker = Tracker(localizer, TrackConfig(min_inliers=track_min_inliers,
-                                             max_position_std_m=config.max_position_std_m))
+    tracker = Tracker(localizer, TrackConfig(
+        min_inliers=track_min_inliers, max_position_std_m=config.max_position_std_m,
+        detector=None if track_detector == "map" else track_detector))
     frames = stream if limit is None else itertools.islice(stream, limit)
     total = stream.n_frames if limit is None else min(limit, stream.n_frames or limit)
     info = {"source": {"kind": stream.kind, "path": str(stream.path),
                        "n_frames": stream.n_frames},
             "map": str(map_path), "settings": {**settings, "retrieval": config.retrieval,
-                                               "track_min_inliers": track_min_inliers}}
+                                               "track_min_inliers": track_min_inliers,
+                                               "track_detector": track_detector}}
     with progress_bar(not _quiet(), total=total, desc="track") as wrap:
         result = track_stream(frames, tracker, output, overwrite=overwrite, progress=wrap,
                               info=info)

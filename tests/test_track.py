@@ -83,6 +83,30 @@ def test_track_fr1_whole_recording(tmp_path, fr1_dir, map_s10):
     assert all(f["timings_ms"]["relocalize"] == 0 for f in tracked)  # no retrieval
 
 
+def test_tracked_frames_by_either_detector(tmp_path, fr1_dir, map_s10):
+    """Tracked frames extract with OpenCV's detector by default and with the map's own
+    (grid) detector on request: the first 60 fr1 frames posed and accurate either way, the
+    keypoints of tracked frames differing (the first, relocalized, frame extracts as the
+    map did in both)."""
+    from reloc.localization.tracker import TrackConfig
+
+    runs = {}
+    for det in ("opencv", "map"):
+        out = tmp_path / det
+        s = _track([str(fr1_dir), "--map", str(map_s10), "-o", str(out), "--limit", "60",
+                    "--track-detector", det])
+        assert s["n_frames"] == 60 and s["posed_rate"] == 1.0 and s["n_off_10cm_10deg"] == 0
+        assert s["ate_m"]["rmse"] <= 0.015
+        runs[det] = _frames(out)
+    a, b = runs["opencv"], runs["map"]
+    assert a[0]["status"] == b[0]["status"] == "relocalized"
+    assert a[0]["t_world_cam"] == b[0]["t_world_cam"]
+    assert a[1]["status"] == b[1]["status"] == "tracked"
+    assert a[1]["t_world_cam"] != b[1]["t_world_cam"]  # (other keypoints, another refinement)
+    with pytest.raises(ValueError, match="detector"):
+        TrackConfig(detector="sift")
+
+
 # ------------------------------------------------------- losses and relocalization
 
 

@@ -67,7 +67,7 @@ from reloc.core.geometry import (
 from reloc.core.timing import Stopwatch
 from reloc.core.workers import background
 from reloc.features import orb as features
-from reloc.features.orb import extract
+from reloc.features.orb import OrbConfig, extract
 from reloc.io.images import sample_depth_m
 from reloc.localization import localmap
 from reloc.localization.localmap import LocalMapResult, QueryFeatures
@@ -431,9 +431,10 @@ class Localizer:
 
     # -------------------------------------------------------------------- the stages
 
-    def extract(self, image: np.ndarray) -> QueryFeatures:
-        """ORB keypoints and descriptors with the map's settings, undistorted."""
-        keypoints, desc = extract(image, self.data.orb_config,
+    def extract(self, image: np.ndarray, orb: OrbConfig | None = None) -> QueryFeatures:
+        """ORB keypoints and descriptors with the map's settings (or ``orb``: e.g. another
+        detector with the same pyramid and descriptors), undistorted."""
+        keypoints, desc = extract(image, orb or self.data.orb_config,
                                   threads=self.config.threads)
         return self._features(keypoints, desc)
 

@@ -1,7 +1,9 @@
 """Continuous localization of a camera stream against a saved map (ORB-SLAM's
 localization-only mode): ``Tracker.track`` takes one frame at a time.
 
-1. extract     ORB with the map's settings (``Localizer.extract``; no retrieval).
+1. extract     ORB with the map's pyramid and descriptors (``Localizer.extract``; no
+               retrieval), by OpenCV's detector (``TrackConfig.detector``): about half the
+               cost of the map's grid detector, which relocalization keeps.
 2. predict     constant velocity on SE(3): the last frame-to-frame motion applied again,
                scaled by the time since the last frame.
 3. track       the 3D points of the mapped views near the predicted pose and near the last
@@ -22,6 +24,7 @@ are relocalized until one succeeds ("relocalized"), then tracking resumes ("trac
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +42,7 @@ from reloc.core.geometry import (
 )
 from reloc.core.timing import Stopwatch
 from reloc.core.workers import background
+from reloc.features.orb import DETECTORS
 from reloc.localization import localmap
 from reloc.localization.localize import (
     MAX_POSITION_STD_M,
@@ -73,6 +77,11 @@ class TrackConfig:
     refine_rounds: int = 2  # inlier re-classifications per refinement (refine_pose's rounds)
     local_map_frames: int = 6  # mapped views around the predicted pose (and the last pose)
     max_speed_ratio: float = 3.0  # time scaling of the velocity is capped at this
+    # ORB detector of tracked frames ("opencv", "grid"; None: the map's). The descriptors
+    # and pyramid stay the map's; a relocalized frame always extracts as the map did.
+    # chosen on fr1_xyz (dev, bench_track): OpenCV's 7.7 ms per frame against 13.6, ATE
+    # 1.04 cm against 0.94 (the target: 1.5)
+    detector: str | None = "opencv"
 
     def __post_init__(self) -> None:
         if self.min_inliers < 6:
@@ -83,6 +92,8 @@ class TrackConfig:
             raise ValueError("positive search radii are required")
         if self.local_map_frames < 1:
             raise ValueError("local_map_frames must be >= 1")
+        if self.detector is not None and self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {', '.join(DETECTORS)} (or None)")
 
 
 @dataclass
@@ -180,6 +191,9 @@ class Tracker:
         self._frame_searches: dict[int, ProjectionSearch] = {}  # map side per mapped frame
         self._frame_point_covs: dict[int, np.ndarray | None] = {}  # noise model per frame
         self._offsets = np.asarray(localizer.data.feature_offsets, np.int64)
+        orb = localizer.data.orb_config  # tracked frames: the map's, with the tracking detector
+        self._track_orb = (orb if self.config.detector is None
+                           else dataclasses.replace(orb, detector=self.config.detector))
         self.reset()
 
     def reset(self) -> None:
@@ -216,7 +230,7 @@ class Tracker:
     def _track(self, query: QueryInput, ms: dict[str, float]) -> TrackedFrame:
         cfg, loc = self.config, self.localizer
         watch = Stopwatch()
-        feats = loc.extract(query.image)
+        feats = loc.extract(query.image, self._track_orb)
         ms["extract"] = watch.timings()["total"]
         watch = Stopwatch()
         base = {"name": query.name, "timestamp_s": query.timestamp_s,
