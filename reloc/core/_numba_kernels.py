@@ -351,10 +351,20 @@ def _rotation_of(w):  # pragma: no cover - compiled
 
 
 @_jit
+def _in_camera(X, i, R, t):  # pragma: no cover - compiled
+    # the camera-frame coordinates of world point X[i] under cam_from_world (R, t)
+    return (R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0],
+            R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1],
+            R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2])
+
+
+@_jit
 def _whitening_rows(X, sig, pcov, has_pcov, R, t, fx, fy, w00, w10, w11
                     ):  # pragma: no cover - compiled
     # reloc.core.geometry._whitening at the pose (R, t): W = inverse lower Cholesky factor
     # of sig^2 I + P R C R^T P^T (P the projection Jacobian at the camera-frame point)
+    q0 = np.empty(3)
+    q1 = np.empty(3)
     for i in range(X.shape[0]):
         s2 = sig[i] * sig[i]
         if not has_pcov:
@@ -362,15 +372,11 @@ def _whitening_rows(X, sig, pcov, has_pcov, R, t, fx, fy, w00, w10, w11
             w10[i] = 0.0
             w11[i] = 1.0 / sig[i]
             continue
-        x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
-        y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
-        z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        x, y, z = _in_camera(X, i, R, t)
         if not z > 1e-6:
             x, y, z = 0.0, 0.0, 1.0
         iz = 1.0 / z
         # rows of d(pixel) / d(world point): q0 = p0 R, q1 = p1 R
-        q0 = np.empty(3)
-        q1 = np.empty(3)
         for k in range(3):
             q0[k] = fx * iz * R[0, k] - fx * x * iz * iz * R[2, k]
             q1[k] = fy * iz * R[1, k] - fy * y * iz * iz * R[2, k]
@@ -410,9 +416,7 @@ def _normal_equations(X, uv, w00, w10, w11, wts, use, R, t, fx, fy, cx, cy, delt
     for i in range(X.shape[0]):
         if not use[i]:
             continue
-        x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
-        y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
-        z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        x, y, z = _in_camera(X, i, R, t)
         if not z > 1e-6:
             continue
         n_used += 1
@@ -489,9 +493,7 @@ def refine_pose(X, uv, sig, wts, pcov, has_pcov, R, t, fx, fy, cx, cy, chi2, rou
         settled = converged
         n_inl = 0
         for i in range(n):
-            x = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
-            y = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
-            z = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+            x, y, z = _in_camera(X, i, R, t)
             new = False
             if z > 1e-6:
                 r0 = fx * x / z + cx - uv[i, 0]

@@ -29,7 +29,7 @@ from reloc.core.camera import PRESETS, Camera, DepthCamera
 from reloc.core.errors import FormatError, SequenceError
 from reloc.core.geometry import matrix_to_pose_tum, rigidity_problem
 from reloc.io.layout_kinds import LAYOUT_7SCENES, LAYOUT_SCANNET, LAYOUT_TUM, LAYOUTS
-from reloc.io.posefiles import FORMAT_TUM, detect_pose_format, pose_recording
+from reloc.io.posefiles import FORMAT_TUM, detect_pose_format, is_number, pose_recording
 from reloc.io.tum import (
     DEFAULT_MAX_DT_S,
     Frame,
@@ -124,21 +124,13 @@ def read_matrix_4x4(source: PathOrHandle) -> tuple[np.ndarray, list[int], str]:
         try:
             rows.append([float(t) for t in tokens])
         except ValueError:
-            bad = next(t for t in tokens if not _is_float(t))
+            bad = next(t for t in tokens if not is_number(t))
             raise FormatError(f"not a number: {bad!r}", where=f"{name}:{lineno}") from None
         lines.append(lineno)
     if len(rows) != 4:
         raise FormatError(f"{len(rows)} rows, a 4x4 matrix has 4",
                           where=f"{name}:{lines[-1] if lines else 1}")
     return np.asarray(rows, np.float64), lines, name
-
-
-def _is_float(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
 
 
 def read_pose_4x4(source: PathOrHandle) -> np.ndarray | None:

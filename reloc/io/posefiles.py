@@ -60,7 +60,8 @@ _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", "
 _COLOR_MARKER = ".color"  # 7-Scenes: frame-NNNNNN.color.png
 
 
-def _is_number(token: str) -> bool:
+def is_number(token: str) -> bool:
+    """Whether a text token parses as a float."""
     try:
         float(token)
     except ValueError:
@@ -80,10 +81,10 @@ def detect_pose_format(source: str | Path) -> str:
     is TUM; a name that is not a number followed by 7 or 8 numbers is a names list; a file
     without rows is TUM. Anything else raises ``FormatError`` naming the file and line."""
     for name, lineno, tokens in _data_rows(source):
-        if len(tokens) == 8 and all(_is_number(t) for t in tokens):
+        if len(tokens) == 8 and all(is_number(t) for t in tokens):
             return FORMAT_TUM
-        if len(tokens) in (8, 9) and not _is_number(tokens[0]) \
-                and all(_is_number(t) for t in tokens[1:]):
+        if len(tokens) in (8, 9) and not is_number(tokens[0]) \
+                and all(is_number(t) for t in tokens[1:]):
             return FORMAT_NAMES
         raise FormatError(
             f"not a pose row ({len(tokens)} columns): {' '.join(tokens)[:80]!r}",
