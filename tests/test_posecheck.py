@@ -180,3 +180,18 @@ def test_too_few_frames_are_not_checked(fr1_dir, tmp_path):
     off = build_map(fr1_dir, tmp_path / "off.h5", range_s=(0.0, 0.2), jobs=1,
                     index="none", pose_check="off")
     assert off.pose_check == {}
+
+
+def test_sparse_map_of_a_turning_camera_is_not_refused(fr3_dir, fr1_dir, planted, tmp_path):
+    """Mapped frames far apart (fr3_teddy every 10th / 20th frame: 0.7 / 1.3 s, turned by up
+    to 30 degrees round the teddy) match mostly wrongly; the pose-free epipolar filter keeps
+    a correct map from being refused (47 px without it at stride 20), and a planted
+    mistake in a sparse map is still named."""
+    s10 = build_map(fr3_dir, tmp_path / "s10.h5", stride=10, jobs=1, index="none")
+    (rc,) = s10.pose_check["recordings"]
+    assert rc["passed"] is True and rc["median_px"] < 5.0 and rc["n_pairs"] >= 3, rc
+    s20 = build_map(fr3_dir, tmp_path / "s20.h5", stride=20, jobs=1, index="none")
+    assert s20.pose_check["passed"] is True
+    with pytest.raises(PoseCheckError, match="quaternion order"):
+        build_map(fr1_dir, tmp_path / "wxyz.h5", stride=10, jobs=1, index="none",
+                  poses=planted / "wxyz.txt")

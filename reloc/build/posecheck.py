@@ -43,7 +43,13 @@ logger = logging.getLogger(__name__)
 # <= 10 px (2.6x the worst correct map, 3x below the pose mistakes) and no alternative
 # that explains the matches 2x better: on correct maps every alternative is 2.2-10x
 # *worse*, while a depth-unit mistake on a short recording (12.3 px at 0-3 s of fr1)
-# re-scores to 3.1 px.
+# re-scores to 3.1 px. Measured again with the epipolar filter (``_epipolar_inliers``),
+# which came after them: correct maps fr1 2.3 / 2.9 (0-3 s) / 3.3 (--stride 10) / 3.8
+# (--stride 30), fr3 2.9 / 2.9 / 3.6 (--stride 10), 7-Scenes 2.4 / 3.1 (0-5 s) / 3.8
+# (--stride 10); fr1 0-3 s with w-x-y-z quaternions 62.9, inverted 30.4, depth x5 12.4,
+# x0.2 60.6, focal x1.25 9.7 (--stride 10: 67.1, 76.8, 18.1). Before it, fr3 --stride 20
+# (frames 1.3 s apart, turned by up to 30 degrees) failed at 47 px, wrong matches
+# outnumbering right ones; with it, too few pairs keep 20 matches, and it is not checked.
 PASS_MEDIAN_PX = 10.0
 FIX_GAIN = 2.0  # an alternative explains the matches: it passes and is this much better
 MAX_PAIRS = 16  # frame pairs matched per recording (the check's cost: a few ms a pair)
@@ -56,6 +62,7 @@ TARGET_TURN_DEG = 8.0
 PARTNER_WINDOW = 30
 MAX_TURN_DEG = 30.0  # partners turned further are not considered (little overlap)
 RATIO = 0.8  # Lowe ratio of the matches (Hamming, 2-NN), as reloc query
+EPIPOLAR_PX = 3.0  # matches farther from the pair's epipolar line are dropped (OpenCV's default)
 MAX_HAMMING = 64
 BEHIND_PX = 1e4  # the error of a point that lands behind camera B (or at z < 1 cm)
 # depth factors tried on every map: depth scales of 1000 / 5000 / 1 (millimetres, TUM,
@@ -249,21 +256,42 @@ def _match_pairs(data: MapData, frames: np.ndarray, max_pairs: int) -> list[_Pai
             if len(qa):  # mutual: a's descriptor is also b's feature's nearest of a
                 keep = nearest_query(desc_a, desc_b[tb]) == qa
                 qa, tb = qa[keep], tb[keep]
+            ra, rb = qa + sa.start, tb + sb.start
+            undist = (np.asarray(feats.keypoints_undist[ra], np.float64),
+                      np.asarray(feats.keypoints_undist[rb], np.float64))
+            keep = _epipolar_inliers(*undist)
+            qa, tb, ra, rb = qa[keep], tb[keep], ra[keep], rb[keep]
+            undist = (undist[0][keep], undist[1][keep])
             depth_b = np.asarray(feats.depth_m[sb])
             n_depth = np.isfinite(depth_a[qa]).sum() + np.isfinite(depth_b[tb]).sum()
             if n_depth < 2 * MIN_MATCHES:
                 continue
-            ra, rb = qa + sa.start, tb + sb.start
             out.append(_Pair(
                 a, b,
                 (np.asarray(feats.keypoints[ra])[:, :2].astype(np.float64),
                  np.asarray(feats.keypoints[rb])[:, :2].astype(np.float64)),
-                (np.asarray(feats.keypoints_undist[ra], np.float64),
-                 np.asarray(feats.keypoints_undist[rb], np.float64)),
+                undist,
                 (depth_a[qa].astype(np.float64), depth_b[tb].astype(np.float64)),
                 (poses[k], poses[j])))
             break
     return out
+
+
+def _epipolar_inliers(px_a: np.ndarray, px_b: np.ndarray) -> np.ndarray:
+    """Which matches (undistorted pixels of the two frames) agree with one epipolar
+    geometry: a fundamental matrix by RANSAC (OpenCV, ``EPIPOLAR_PX`` from its epipolar
+    line). It uses neither poses nor depths, so it cannot hide a mistake in them; it
+    removes the wrong matches, which dominate between frames far apart (a sparse map of
+    a camera turning round an object) and would fail a correct map."""
+    import cv2
+
+    keep = np.zeros(len(px_a), bool)
+    if len(px_a) < 8:
+        return keep
+    _, mask = cv2.findFundamentalMat(px_a, px_b, cv2.FM_RANSAC, EPIPOLAR_PX, 0.999)
+    if mask is not None:
+        keep[:] = mask.ravel().astype(bool)
+    return keep
 
 
 # ----------------------------------------------------------------- scoring
