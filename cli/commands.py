@@ -134,7 +134,8 @@ def config_from_options(retrieval, **settings):
               help="Map only the frames in this time range, in seconds from the first frame "
               "(end exclusive; 0:15, :15 or 15:); the others are held out.")
 @click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Map every N-th frame (of those in --range); the others are held out.")
+              help="Map every N-th frame (of those in --range with depth and a pose, from the "
+              "first of them); the others are held out.")
 @click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0), default=0.02,
               show_default=True, help="Association tolerance in seconds (depth and ground truth).")
 @click.option("--index", "index_kind", type=click.Choice(("none", *INDEX_KINDS)),

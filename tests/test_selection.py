@@ -29,6 +29,18 @@ def test_range_and_stride_by_hand():
     assert FrameSelection().is_default and not FrameSelection(stride=2).is_default
 
 
+def test_stride_counts_only_frames_that_can_be_mapped():
+    # frames 0-2 have no pose (ground truth starts later) and 7 no depth: with a stride
+    # they cost no keyframe, so the map starts at the first usable frame
+    fr = _frames()
+    usable = [i not in (0, 1, 2, 7) for i in range(len(fr))]
+    roles = FrameSelection(stride=4).mapped_roles(fr, usable)
+    assert [i for i, r in enumerate(roles) if r] == [3, 8, 12, 16]
+    # without a stride every frame in range is taken, to be reported as skipped if unusable
+    roles = FrameSelection(range_s=(None, 0.5)).mapped_roles(fr, usable)
+    assert [i for i, r in enumerate(roles) if r] == [0, 1, 2, 3, 4]
+
+
 @pytest.mark.parametrize("text,expect", [("0:15", (0.0, 15.0)), (":15", (None, 15.0)),
                                          ("2.5:", (2.5, None)), (" 1 : 2 ", (1.0, 2.0))])
 def test_parse_range(text, expect):
@@ -50,7 +62,7 @@ def test_cli_maps_the_range_and_holds_out_the_rest(tmp_path, fr3_dir):
     seq = load_sequence(fr3_dir)
     t0 = seq.frames[0].timestamp_s
     in_range = [f for f in seq.frames if f.timestamp_s - t0 < 3.0]
-    expect = [f.index for f in in_range[::2] if f.depth and f.t_world_cam is not None]
+    expect = [f.index for f in in_range if f.depth and f.t_world_cam is not None][::2]
     assert data.frames.index.tolist() == expect
     # the other frames are held out: reloc evaluate queries them
     assert len(data.frames) + len(data.heldout) + sum(data.build["skipped"].values()) == \

@@ -109,9 +109,10 @@ class FrameSelection:
     in the map as a query of ``reloc evaluate``, not mapped).
 
     range_s: (start, end) in seconds from the first colour frame, end exclusive,
-    either side None for open; stride: map every N-th frame of those in the range
-    (counted from the first of them); holdout_every / holdout_offset: of those,
-    frames with ``index % every == offset`` are held out too (0 = none).
+    either side None for open; stride: map every N-th frame of those in the range that
+    have depth and a pose, counted from the first of them, so that a frame that cannot be
+    mapped costs no keyframe; holdout_every / holdout_offset: of those, frames with
+    ``index % every == offset`` are held out too (0 = none).
     """
 
     range_s: tuple[float | None, float | None] = (None, None)
@@ -137,19 +138,25 @@ class FrameSelection:
         return self == FrameSelection(holdout_every=self.holdout_every,
                                       holdout_offset=self.holdout_offset)
 
-    def mapped_roles(self, frames: list[Frame]) -> list[bool]:
-        """Per frame: True when it is to be mapped (if it has depth and ground truth)."""
+    def mapped_roles(self, frames: list[Frame],
+                     usable: list[bool] | None = None) -> list[bool]:
+        """Per frame: True when it is to be mapped (if it has depth and a pose). usable:
+        per frame, whether it has both (default: all); with a stride, only usable frames
+        count, and an unusable one is never taken (with stride 1 it is, to be reported
+        as skipped)."""
         if not frames:
             return []
+        usable = [True] * len(frames) if usable is None else usable
         t0 = frames[0].timestamp_s
         start, end = self.range_s
         out = []
-        n_in_range = 0
-        for fr in frames:
+        n_counted = 0
+        for fr, ok in zip(frames, usable, strict=True):
             rel = fr.timestamp_s - t0
             inside = (start is None or rel >= start - 1e-6) and (end is None or rel < end - 1e-6)
-            take = inside and n_in_range % self.stride == 0
-            n_in_range += inside
+            counts = inside and (ok or self.stride == 1)
+            take = counts and n_counted % self.stride == 0
+            n_counted += counts
             if self.holdout_every and fr.index % self.holdout_every == self.holdout_offset:
                 take = False
             out.append(take)
@@ -333,7 +340,9 @@ def _split(seq: Sequence, selection: FrameSelection) -> tuple[list[Frame], list[
     heldout: list[Frame] = []
     skipped = ({"no_depth": 0, "no_pose_outside_trajectory": 0, "no_pose_trajectory_gap": 0}
                if from_file else {"no_depth": 0, "no_groundtruth": 0})
-    for fr, take, reason in zip(seq.frames, selection.mapped_roles(seq.frames), why,
+    usable = [f.t_world_cam is not None and f.depth is not None and f.split != "test"
+              for f in seq.frames]
+    for fr, take, reason in zip(seq.frames, selection.mapped_roles(seq.frames, usable), why,
                                 strict=True):
         if not take or fr.split == "test":
             heldout.append(fr)
