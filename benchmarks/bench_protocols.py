@@ -11,7 +11,7 @@ never enter the map; maps built by ``reloc.build.builder.build_map`` as ``reloc 
   frame of the second half (fr1_xyz, fr3_teddy; 7-Scenes redkitchen seq-01: the first 125
   of its 250 frames).
 * ``sparse``: map every N-th frame, N = 10, 20 and 30 (``--stride N``), query all others
-  (fr1_xyz, fr3_teddy).
+  (fr1_xyz, fr3_teddy; 7-Scenes redkitchen seq-01: N = 10).
 * ``wide``: wide baseline. Keyframes of the recording (fr3_teddy: each >= 15 degrees from
   the last, as the camera turns around the teddy; fr1_xyz: 1 s apart, ground truth),
   every other one mapped, the others queried (a folder of the keyframes in the workdir).
@@ -57,6 +57,7 @@ KITCHEN_SFM = "7scenes_redkitchen_sfm"  # the same frames, posed and scored by t
 SFM_POSES = "sfm_pgt_seq-01.txt"  # (beside seq-01 in ../shared/data/7scenes/redkitchen)
 OTHER = {FR1: FR3, FR3: FR1, KITCHEN: FR3, KITCHEN_SFM: FR3}
 SPARSE_STRIDES = (10, 20, 30)
+KITCHEN_STRIDE = 10  # PROTOCOLS.md's 7-Scenes sparse split: map every 10th frame
 HOLDOUT_EVERY = 5
 KITCHEN_MAPPED = 125  # revisit on 7-Scenes: the first 125 of the 250 shared frames
 PROTOCOLS = ("revisit", "sparse", "wide", "interleaved")
@@ -144,17 +145,25 @@ def map_specs(data: Path, protocols: list[str], workdir: Path) -> list[dict[str,
                     f"--holdout-every {HOLDOUT_EVERY} --holdout-offset {k}", phase=k,
                     negatives=k == 0)
     kitchen = recording_dir(data, KITCHEN)
-    if "revisit" in protocols and kitchen.is_dir():
+    if not kitchen.is_dir():
+        return specs
+    sfm = kitchen.parent / SFM_POSES
+    splits = []  # PROTOCOLS.md's two 7-Scenes splits of the shared frames
+    if "revisit" in protocols:
         from reloc.io.layouts import open_recording
 
         frames = open_recording(kitchen).frames
         end = round((frames[KITCHEN_MAPPED - 1].timestamp_s + frames[KITCHEN_MAPPED].timestamp_s)
                     / 2 - frames[0].timestamp_s, 3)
-        add("revisit", KITCHEN, kitchen, {"range_s": (None, end)}, f"--range :{end}")
-        sfm = kitchen.parent / SFM_POSES
+        splits.append(("revisit", {"range_s": (None, end)}, f"--range :{end}"))
+    if "sparse" in protocols:
+        n = KITCHEN_STRIDE
+        splits.append((f"sparse{n}", {"stride": n}, f"--stride {n}"))
+    for protocol, build, cli in splits:
+        add(protocol, KITCHEN, kitchen, build, cli)
         if sfm.is_file():  # the same split, posed and scored by the SfM pseudo ground truth
-            add("revisit", KITCHEN_SFM, kitchen, {"range_s": (None, end), "poses": sfm},
-                f"--range :{end} --poses {SFM_POSES} (evaluate --groundtruth {SFM_POSES})",
+            add(protocol, KITCHEN_SFM, kitchen, {**build, "poses": sfm},
+                f"{cli} --poses {SFM_POSES} (evaluate --groundtruth {SFM_POSES})",
                 negatives=False, groundtruth=sfm)
     return specs
 
