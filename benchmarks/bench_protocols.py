@@ -168,24 +168,15 @@ def map_specs(data: Path, protocols: list[str], workdir: Path) -> list[dict[str,
     return specs
 
 
-def kitchen_groundtruth_std_m(data: Path) -> float:
-    """The 7-Scenes ground truths' own error (m, each axis): KinectFusion's and the SfM
-    pseudo ground truth's camera centres of the shared frames compared
-    (``metrics.groundtruth_disagreement_std_m``: rigidly aligned, half the variance each).
+def kitchen_groundtruth_error(data: Path):
+    """The 7-Scenes ground truths' own relative error by baseline: KinectFusion's and the
+    SfM pseudo ground truth's camera centres of the shared frames compared
+    (``evaluator.groundtruth_error_between``: rigidly aligned, half the variance each).
     The calibration of the 7-Scenes rows allows for it, against either ground truth."""
-    from reloc.evaluation.metrics import groundtruth_disagreement_std_m
-    from reloc.io.layouts import open_recording
-    from reloc.io.posefiles import pose_recording
+    from reloc.evaluation.evaluator import groundtruth_error_between
 
-    seq = open_recording(recording_dir(data, KITCHEN))
-    sfm = pose_recording(seq, recording_dir(data, KITCHEN).parent / SFM_POSES,
-                         nearest_fallback=False)
-    nan = np.full(3, np.nan)
-
-    def centres(frames: list) -> np.ndarray:
-        return np.array([nan if f.t_world_cam is None else np.asarray(f.t_world_cam)[:3]
-                         for f in frames])
-    return groundtruth_disagreement_std_m(centres(seq.frames), centres(sfm.frames))
+    kitchen = recording_dir(data, KITCHEN)
+    return groundtruth_error_between(kitchen, kitchen.parent / SFM_POSES)
 
 
 def ensure_map(spec: dict[str, Any], data: Path, workdir: Path, orb) -> Path:
@@ -222,6 +213,7 @@ def _row(summary: dict[str, Any], protocol: str, sequence: str, mode: str) -> di
         "false_accepts": s["n_false_accepts_queries"],
         "worse_5cm_5deg": s.get("n_accepted_worse_5cm_5deg"),
         "inside_95": cal.get("inside_95"), "groundtruth_std_m": cal.get("groundtruth_std_m"),
+        "groundtruth_error": cal.get("groundtruth_error"),
         "recall_at_1": s["recall_at_1"], "ceiling": ov.get("n_with_overlapping_view"),
         "latency_median_ms": s["latency_ms"]["median"], "latency_p95_ms": s["latency_ms"]["p95"],
         "negatives": (s["negatives"] or {}).get("n"),
@@ -303,15 +295,21 @@ def main(argv: list[str] | None = None) -> None:
                   + (f", negatives {res.summary['negatives']['n_accepted']}/"
                      f"{res.summary['negatives']['n']}" if res.summary["negatives"] else ""),
                   flush=True)
-    gt_std = {name: LocalizeConfig(**overrides).map_pose_std_m for name in (FR1, FR3)}
+    gt_std: dict[str, Any] = {name: LocalizeConfig(**overrides).map_pose_std_m
+                              for name in (FR1, FR3)}
     if any(s["sequence"] in (KITCHEN, KITCHEN_SFM) for s in specs):
-        gt_std[KITCHEN] = gt_std[KITCHEN_SFM] = kitchen_groundtruth_std_m(args.data)
-        print(f"7-Scenes: the two ground truths give each an error of "
-              f"{gt_std[KITCHEN] * 1000:.1f} mm per axis", flush=True)
+        by_baseline = kitchen_groundtruth_error(args.data)
+        gt_std[KITCHEN] = gt_std[KITCHEN_SFM] = by_baseline
+        print("7-Scenes: the two ground truths give each a relative error, by baseline, of "
+              + ", ".join(
+                  f"{s * 1000:.1f} mm at {d * 100:.0f} cm"
+                  for d, s in zip(by_baseline.baseline_m, by_baseline.std_m, strict=True)),
+              flush=True)
     for key, acc in per_query.items():
         protocol, sequence, mode = key.split("/")
         summary = summarize_records(acc["queries"], acc["negatives"],
-                                    groundtruth_std_m=gt_std[sequence])
+                                    groundtruth_std_m=gt_std[sequence],
+                                    map_pose_std_m=LocalizeConfig(**overrides).map_pose_std_m)
         rows.append(_row(summary, protocol, sequence, mode))
     for protocol in sorted({s["protocol"] for s in specs}):
         for name in (FR1, FR3, KITCHEN, KITCHEN_SFM):

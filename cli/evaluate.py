@@ -92,6 +92,12 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
               metavar="M", help="The ground truth's own position error (m, each axis) that "
               "the covariance calibration allows for [default: the map pose error the covariance "
               "assumes].")
+@click.option("--groundtruth-error-from", "groundtruth_other", type=click.Path(path_type=Path),
+              default=None, metavar="FILE",
+              help="A second ground truth of the same frames (either pose file format): the two "
+              "measure the ground truth's relative error by baseline, and the calibration allows "
+              "for it at each query's distance to its nearest mapped view (instead of "
+              "--groundtruth-std-m).")
 @query_camera_option
 @click.option("--max-dt", type=FiniteFloatRange(min=0.0, min_open=True, max=1.0),
               default=None, help="Association tolerance in seconds [default: the map's].")
@@ -105,18 +111,27 @@ def format_table(summary: dict, report_dir: Path | None = None) -> str:
 @query_scheduler_option
 @verbosity_options
 def evaluate_cmd(sequence_dir, map_path, output, every, limit, negatives_dir, groundtruth_file,
-                 groundtruth_std_m, camera, max_dt, as_json, no_plots, overwrite, jobs,
-                 scheduler, **kwargs):
+                 groundtruth_std_m, groundtruth_other, camera, max_dt, as_json, no_plots,
+                 overwrite, jobs, scheduler, **kwargs):
     """Localize the frames of SEQUENCE_DIR that are not in the map (the map's held-out
     frames when it was built from SEQUENCE_DIR) and write a report of the errors."""
     from reloc.core.camera import resolve_camera
     from reloc.distributed.cluster import connect, resolve_scheduler
-    from reloc.evaluation.evaluator import evaluate
+    from reloc.evaluation.evaluator import evaluate, groundtruth_error_between
     from reloc.evaluation.report import check_report_dir, summary_json, write_report
 
+    if groundtruth_other is not None and groundtruth_std_m is not None:
+        raise click.UsageError("--groundtruth-error-from and --groundtruth-std-m exclude "
+                               "each other")
     config = config_from_options(**_config_kwargs(kwargs))
     output = output or Path(f"reloc-report-{Path(sequence_dir).resolve().name}")
     check_report_dir(output, overwrite)  # fail before the long part
+    if groundtruth_other is not None:
+        from reloc.io.tum import DEFAULT_MAX_DT_S
+
+        groundtruth_std_m = groundtruth_error_between(
+            sequence_dir, groundtruth_other, groundtruth=groundtruth_file,
+            max_dt_s=DEFAULT_MAX_DT_S if max_dt is None else max_dt)
     cam = resolve_camera(camera) if camera else None
     scheduler = resolve_scheduler(scheduler)
     with contextlib.ExitStack() as stack:

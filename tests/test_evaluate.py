@@ -180,6 +180,41 @@ def test_fr1_report_files(fr1_report):
     assert f"| queries | {s['n_queries']} |" in md
 
 
+def test_calibration_with_a_groundtruth_error_by_baseline(fr1_report):
+    """A ground truth's relative error measured by baseline replaces the map's assumed
+    error: 6 mm x sqrt(2) at every baseline (the default's two 6 mm) gives the default's
+    normalised errors; one growing with the baseline is read at each query's distance to
+    its nearest mapped view."""
+    from reloc.evaluation.evaluator import summarize_records
+    from reloc.evaluation.metrics import GroundTruthError
+
+    result, _ = fr1_report
+    queries = result.queries
+    try:
+        summarize_records(queries)
+        default = np.array([q.position_nees for q in queries])
+        assert np.isfinite(default).sum() >= 0.9 * len(queries)
+        flat = GroundTruthError((0.01, 1.0), (0.006 * np.sqrt(2.0),) * 2, (10, 10))
+        s = summarize_records(queries, groundtruth_std_m=flat)
+        np.testing.assert_allclose([q.position_nees for q in queries], default, rtol=1e-9)
+        assert s["calibration"]["groundtruth_std_m"] is None
+        assert s["calibration"]["groundtruth_error"]["std_m"] == list(flat.std_m)
+        growing = GroundTruthError((0.0, 0.2), (0.0, 0.05), (10, 10))  # 25 % of the baseline
+        summarize_records(queries, groundtruth_std_m=growing)
+        checked = 0
+        for q in queries:
+            if not np.isfinite(q.position_nees):
+                continue
+            e = q.est_t_world_cam[:3] - q.gt_t_world_cam[:3]
+            C = (np.asarray(q.result.pose_cov)[:3, :3] - np.eye(3) * 0.006 ** 2
+                 + np.eye(3) * (0.25 * min(q.nearest_view_m, 0.2)) ** 2)
+            assert q.position_nees == pytest.approx(e @ np.linalg.solve(C, e), rel=1e-9)
+            checked += 1
+        assert checked >= 0.9 * len(queries)
+    finally:
+        summarize_records(queries)  # (the fixture's records as they were)
+
+
 def test_fr1_evo_cross_check(fr1_report, fr1_dir):
     """evo's APE (translation, no alignment) against our summary's RMSE.
 

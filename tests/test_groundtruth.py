@@ -333,6 +333,33 @@ def test_evaluate_scores_against_the_groundtruth_file(mini, mini_map, tmp_path):
         "`--groundtruth`, 16 frames posed)" in text
 
 
+def test_evaluate_measures_the_groundtruth_error_from_a_second_one(mini, mini_map, tmp_path):
+    """--groundtruth-error-from: a second ground truth of the frames, the first with 1 cm
+    of independent noise per frame and axis (a names file): the calibration allows for
+    the relative error they measure, about 1 cm at every baseline, and names it."""
+    import json
+
+    _, names, poses = _frame_poses(mini)
+    noisy = poses.copy()
+    noisy[:, :3] += np.random.default_rng(5).normal(0.0, 0.01, (len(poses), 3))
+    other = tmp_path / "other.txt"
+    other.write_text("# name qw qx qy qz tx ty tz\n" + "".join(
+        _names_row(n, p, focal=False) + "\n" for n, p in zip(names, noisy, strict=True)))
+    args = ["evaluate", mini.root, "--map", mini_map, "--json", "--no-plots"]
+    res = run_cli(*args, "-o", tmp_path / "a", "--groundtruth-error-from", other)
+    assert res.exit_code == 0, res.output
+    cal = json.loads(res.output)["calibration"]
+    err = cal["groundtruth_error"]
+    assert cal["groundtruth_std_m"] is None and len(err["baseline_m"]) >= 3, err
+    assert "other.txt" in err["source"]
+    np.testing.assert_allclose(err["std_m"], 0.01, rtol=0.4)
+    plain = json.loads(run_cli(*args, "-o", tmp_path / "b").output)["calibration"]
+    assert cal["nees_median"] < plain["nees_median"]  # 1 cm allowed, not 6 mm + 6 mm
+    res = run_cli(*args, "-o", tmp_path / "c", "--groundtruth-error-from", other,
+                  "--groundtruth-std-m", "0.01")
+    assert res.exit_code == 2 and "exclude each other" in res.output
+
+
 BAD = {
     "columns": ("a.png 1 0 0 0 0 0 0 525\nb.png 1 0 0 0 0 0\n", 3, "expected 9 columns"),
     "mixed": ("a.png 1 0 0 0 0 0 0 525\nb.png 1 0 0 0 0 0 0\n", 3, "expected 9 columns"),

@@ -151,3 +151,30 @@ def test_groundtruth_disagreement_measures_each_ground_truths_error():
     assert groundtruth_disagreement_std_m(a, b) == pytest.approx(0.01, rel=0.08)
     with pytest.raises(ValueError):
         groundtruth_disagreement_std_m(a[:2], b[5:7])
+
+
+def test_groundtruth_error_by_baseline():
+    """The same two ground truths, pairs of frames binned by baseline: independent 1 cm
+    noise per frame gives each a relative error of 1 cm x sqrt(2) at every baseline (two
+    frames' errors); a 5 % scale error in one grows with the baseline."""
+    from scipy.spatial.transform import Rotation
+
+    from reloc.evaluation.metrics import GroundTruthError, groundtruth_error_by_baseline
+
+    rng = np.random.default_rng(4)
+    n = 600
+    path = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0)
+    R = Rotation.from_rotvec([0.2, -0.5, 0.5]).as_matrix()
+    a = path + rng.normal(0, 0.01, (n, 3))
+    b = (path + rng.normal(0, 0.01, (n, 3))) @ R.T + [3.0, -1.0, 0.5]
+    err = groundtruth_error_by_baseline(a, b)
+    assert isinstance(err, GroundTruthError) and len(err.baseline_m) >= 5
+    assert np.all(np.diff(err.baseline_m) > 0) and min(err.n_pairs) >= 10
+    np.testing.assert_allclose(err.std_m, 0.01 * np.sqrt(2.0), rtol=0.15)
+    assert err.std_m_at(np.array([0.0, np.nan]))[1] == err.std_m[-1]  # unknown: the widest
+    scaled = groundtruth_error_by_baseline(path, 1.05 * path @ R.T)
+    assert scaled.std_m[-1] > 5 * scaled.std_m[0]
+    far = scaled.baseline_m[-1]
+    assert scaled.std_m[-1] == pytest.approx(0.05 * far / np.sqrt(6.0), rel=0.3)
+    with pytest.raises(ValueError):
+        groundtruth_error_by_baseline(a[:2], b[5:7])

@@ -497,12 +497,20 @@ def _run_negative(localizer: Localizer | MapSet, path: Path, folder: Path) -> Qu
 
 def summarize_records(queries: list[QueryRecord],
                       negatives: list[QueryRecord] | None = None, *,
-                      groundtruth_std_m: float = DEFAULT_GROUNDTRUTH_STD_M) -> dict[str, Any]:
+                      groundtruth_std_m: float | metrics.GroundTruthError =
+                      DEFAULT_GROUNDTRUTH_STD_M,
+                      map_pose_std_m: float = LocalizeConfig.map_pose_std_m) -> dict[str, Any]:
     """The metric part of ``summary.json`` (``reloc.evaluation.metrics.summarize_queries``) from
     evaluated queries (and negatives, or None); sets each query's errors, recall hit,
     false accept and normalised position error. Records of several evaluations can be
-    pooled. groundtruth_std_m: the ground truth's own error (m, each axis) in the
-    covariance calibration (``summary["calibration"]``)."""
+    pooled.
+
+    The covariance calibration (``summary["calibration"]``) allows for the ground truth's
+    own error. groundtruth_std_m: the query's ground-truth error (m, each axis), added to
+    the reported covariance (which holds the map's assumed error ``map_pose_std_m``); or
+    a ``metrics.GroundTruthError`` measured by baseline: the ground truth's relative error
+    between the query and its nearest mapped view (``nearest_view_m``), which covers the
+    map's poses and the query's, and so replaces the map's assumed error."""
     est = np.array([q.est_t_world_cam for q in queries]).reshape(-1, 7)
     gt = np.array([q.gt_t_world_cam for q in queries]).reshape(-1, 7)
     trans, rot = pose_errors(est, gt)
@@ -513,7 +521,13 @@ def summarize_records(queries: list[QueryRecord],
     cov = np.array([np.full((3, 3), np.nan) if not q.localized or q.result.pose_cov is None
                     else np.asarray(q.result.pose_cov, np.float64)[:3, :3]
                     for q in queries]).reshape(-1, 3, 3)
-    nees = metrics.normalized_position_errors(est[:, :3] - gt[:, :3], cov, groundtruth_std_m)
+    if isinstance(groundtruth_std_m, metrics.GroundTruthError):
+        allowance = groundtruth_std_m.std_m_at(
+            metrics.as_float([q.nearest_view_m for q in queries]))
+        cov = cov - np.eye(3) * map_pose_std_m ** 2
+    else:
+        allowance = np.full(len(queries), groundtruth_std_m)
+    nees = metrics.normalized_position_errors(est[:, :3] - gt[:, :3], cov, allowance)
     for i, q in enumerate(queries):
         q.trans_err_m, q.rot_err_deg = float(trans[i]), float(rot[i])
         q.recall_hit, q.false_accept = bool(hits[i]), bool(fa[i])
@@ -539,6 +553,34 @@ def summarize_records(queries: list[QueryRecord],
     return summary
 
 
+def groundtruth_error_between(
+    sequence_dir: str | Path, other: str | Path, *, groundtruth: str | Path | None = None,
+    max_dt_s: float = DEFAULT_MAX_DT_S,
+) -> metrics.GroundTruthError:
+    """The relative error by baseline of the ground truth that scores the frames of
+    ``sequence_dir`` (the folder's own, or the pose file ``groundtruth``), measured by a
+    second ground truth of the same frames, the pose file ``other`` (TUM trajectory or
+    names list, ``reloc.io.posefiles``; ``metrics.groundtruth_error_by_baseline``).
+    Raises EvaluationError when the two pose fewer than 3 frames in common (or another
+    RelocError for a bad file)."""
+    from reloc.io.posefiles import pose_recording
+
+    seq = open_recording(sequence_dir, max_dt_s=max_dt_s)
+    scoring = seq if groundtruth is None else pose_recording(seq, groundtruth,
+                                                             nearest_fallback=False)
+    second = pose_recording(seq, other, nearest_fallback=False)
+
+    def centres(frames: list[Frame]) -> np.ndarray:
+        return np.array([np.full(3, np.nan) if f.t_world_cam is None
+                         else np.asarray(f.t_world_cam, np.float64)[:3] for f in frames])
+    try:
+        err = metrics.groundtruth_error_by_baseline(centres(scoring.frames),
+                                                    centres(second.frames))
+    except ValueError as e:
+        raise EvaluationError(f"{e} (with the ground truth of the frames)", where=other) from e
+    return dataclasses.replace(err, source=f"{err.source}: against {Path(other).name}")
+
+
 def evaluate(
     sequence_dir: str | Path,
     map_path_or_localizer: str | Path | Localizer | MapSet,
@@ -553,7 +595,7 @@ def evaluate(
     jobs: int = 1,
     client: Any = None,
     groundtruth: str | Path | None = None,
-    groundtruth_std_m: float | None = None,
+    groundtruth_std_m: float | metrics.GroundTruthError | None = None,
 ) -> EvaluationResult:
     """Localize the query frames of ``sequence_dir`` (and the negatives) and measure.
 
@@ -576,11 +618,14 @@ def evaluate(
     records it). groundtruth_std_m: the ground truth's own position error (m, each axis)
     that the covariance calibration allows for (default: the map's,
     ``LocalizeConfig.map_pose_std_m``; ``metrics.groundtruth_disagreement_std_m`` measures
-    it from a second ground truth). Raises EvaluationError (or another RelocError) for bad
-    input.
+    it from a second ground truth), or its relative error by baseline
+    (``metrics.groundtruth_error_by_baseline``; see ``summarize_records``). Raises
+    EvaluationError (or another RelocError) for bad input.
     """
     t_start = time.perf_counter()
-    if groundtruth_std_m is not None and not groundtruth_std_m >= 0:
+    if (groundtruth_std_m is not None
+            and not isinstance(groundtruth_std_m, metrics.GroundTruthError)
+            and not groundtruth_std_m >= 0):
         raise ValueError("groundtruth_std_m must be >= 0 (or None)")
     if every < 1:
         raise ValueError("every must be >= 1")
@@ -650,7 +695,8 @@ def evaluate(
     summary = summarize_records(queries, None if neg_paths is None else negatives,
                                 groundtruth_std_m=(localizer.config.map_pose_std_m
                                                    if groundtruth_std_m is None
-                                                   else groundtruth_std_m))
+                                                   else groundtruth_std_m),
+                                map_pose_std_m=localizer.config.map_pose_std_m)
     summary.update({
         "reloc_version": __version__,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -54,6 +54,7 @@ Definitions (docs/evaluation.md copies them)
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -188,13 +189,15 @@ def distance_errors(distance_m: np.ndarray, reference_m: np.ndarray) -> np.ndarr
 
 
 def normalized_position_errors(err_m: np.ndarray, cov_m2: np.ndarray,
-                               groundtruth_std_m: float) -> np.ndarray:
+                               groundtruth_std_m: float | np.ndarray) -> np.ndarray:
     """(N,) squared Mahalanobis norms e^T (C + s^2 I)^-1 e of position errors e (N, 3)
     under their covariances C (N, 3, 3) plus the ground truth's own error s (m, each
-    axis); NaN where an error or a covariance is missing. For a calibrated covariance they
-    follow chi-square with 3 degrees of freedom (95 % at most 7.815)."""
+    axis; one for all, or (N,)); NaN where an error or a covariance is missing. For a
+    calibrated covariance they follow chi-square with 3 degrees of freedom (95 % at most
+    7.815)."""
     e = np.asarray(err_m, np.float64).reshape(-1, 3)
-    C = np.asarray(cov_m2, np.float64).reshape(-1, 3, 3) + np.eye(3) * groundtruth_std_m ** 2
+    s = np.asarray(groundtruth_std_m, np.float64).reshape(-1, 1, 1)
+    C = np.asarray(cov_m2, np.float64).reshape(-1, 3, 3) + np.eye(3) * s ** 2
     out = np.full(len(e), np.nan)
     ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
     if ok.any():
@@ -202,14 +205,38 @@ def normalized_position_errors(err_m: np.ndarray, cov_m2: np.ndarray,
     return out
 
 
-def groundtruth_disagreement_std_m(centres_a_m: np.ndarray, centres_b_m: np.ndarray) -> float:
-    """One ground truth's own position error (m, each axis), measured by a second ground
-    truth of the same frames: the RMS over frames and axes of the difference of their
-    camera centres (N, 3) after the rotation and translation that best align b to a
-    (Kabsch; the two may use different world frames), over sqrt(2), as for two that err
-    independently and alike. No scale is fitted: a map's depth fixes its scale, and a
-    ground truth of another scale is wrong by as much. Raises ValueError with fewer than 3
-    frames posed by both."""
+# baselines (m) at which ``groundtruth_error_by_baseline`` measures a ground truth's
+# relative error: pairs of frames are binned by the distance between their camera centres
+BASELINE_EDGES_M = (0.0, 0.03, 0.06, 0.1, 0.2, 0.4, 0.8, 1.6, np.inf)
+MIN_PAIRS_PER_BIN = 10
+MAX_PAIRS = 200_000  # pairs sampled (fixed seed) from longer recordings
+
+
+@dataclass(frozen=True)
+class GroundTruthError:
+    """A ground truth's relative position error (m, each axis) between two of its frames,
+    by the distance between their camera centres: what it contributes to a query's
+    position error when the query's pose comes from mapped views ``baseline_m`` away and
+    both are posed by it. ``std_m_at`` interpolates (constant beyond the ends)."""
+
+    baseline_m: tuple[float, ...]  # increasing: the median distance of each bin's pairs
+    std_m: tuple[float, ...]
+    n_pairs: tuple[int, ...]
+    source: str = ""  # how it was measured
+
+    def std_m_at(self, baseline_m: np.ndarray) -> np.ndarray:
+        d = as_float(baseline_m)
+        d = np.where(np.isfinite(d), d, self.baseline_m[-1])  # unknown: the widest
+        return np.interp(d, self.baseline_m, self.std_m)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"baseline_m": list(self.baseline_m), "std_m": list(self.std_m),
+                "n_pairs": list(self.n_pairs), "source": self.source}
+
+
+def _aligned(centres_a_m: np.ndarray, centres_b_m: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The frames posed by both, b rigidly aligned to a (Kabsch, no scale)."""
     a = np.asarray(centres_a_m, np.float64).reshape(-1, 3)
     b = np.asarray(centres_b_m, np.float64).reshape(-1, 3)
     ok = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
@@ -220,21 +247,66 @@ def groundtruth_disagreement_std_m(centres_a_m: np.ndarray, centres_b_m: np.ndar
     U, _, Vt = np.linalg.svd((a - ma).T @ (b - mb))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     R = U @ D @ Vt  # a - ma ~ R (b - mb)
-    resid = a - ma - (b - mb) @ R.T
-    return float(np.sqrt(np.mean(resid ** 2)) / np.sqrt(2.0))
+    return a, ma + (b - mb) @ R.T
 
 
-def calibration_stats(nees: np.ndarray, groundtruth_std_m: float) -> dict[str, Any]:
+def groundtruth_error_by_baseline(centres_a_m: np.ndarray, centres_b_m: np.ndarray
+                                  ) -> GroundTruthError:
+    """One ground truth's relative position error by baseline, measured by a second
+    ground truth of the same frames (camera centres (N, 3), NaN where unposed). b is
+    rigidly aligned to a (``groundtruth_disagreement_std_m``); for each pair of frames i, j
+    the two disagree on the displacement c_j - c_i by a vector whose squared length, over
+    3 axes and 2 ground truths (independent, alike), is one ground truth's relative
+    variance; pairs are binned by their distance (``BASELINE_EDGES_M``; bins with fewer
+    than ``MIN_PAIRS_PER_BIN`` pairs are left out). Raises ValueError with fewer than 3
+    frames posed by both."""
+    a, b = _aligned(centres_a_m, centres_b_m)
+    i, j = np.triu_indices(len(a), 1)
+    if len(i) > MAX_PAIRS:
+        pick = np.random.default_rng(0).choice(len(i), MAX_PAIRS, replace=False)
+        i, j = i[pick], j[pick]
+    dist = np.linalg.norm(a[j] - a[i], axis=1)
+    var = np.sum(((a[j] - a[i]) - (b[j] - b[i])) ** 2, axis=1) / 6.0
+    out_d, out_s, out_n = [], [], []
+    for lo, hi in zip(BASELINE_EDGES_M[:-1], BASELINE_EDGES_M[1:], strict=True):
+        m = (dist >= lo) & (dist < hi)
+        if m.sum() >= MIN_PAIRS_PER_BIN:
+            out_d.append(float(np.median(dist[m])))
+            out_s.append(float(np.sqrt(var[m].mean())))
+            out_n.append(int(m.sum()))
+    if not out_d:
+        raise ValueError("too few pairs of frames posed by both ground truths")
+    return GroundTruthError(tuple(out_d), tuple(out_s), tuple(out_n),
+                            "two ground truths of the same frames, by baseline")
+
+
+def groundtruth_disagreement_std_m(centres_a_m: np.ndarray, centres_b_m: np.ndarray) -> float:
+    """One ground truth's own position error (m, each axis), measured by a second ground
+    truth of the same frames: the RMS over frames and axes of the difference of their
+    camera centres (N, 3) after the rotation and translation that best align b to a
+    (Kabsch; the two may use different world frames), over sqrt(2), as for two that err
+    independently and alike. No scale is fitted: a map's depth fixes its scale, and a
+    ground truth of another scale is wrong by as much. Raises ValueError with fewer than 3
+    frames posed by both."""
+    a, b = _aligned(centres_a_m, centres_b_m)
+    return float(np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(2.0))
+
+
+def calibration_stats(nees: np.ndarray,
+                      groundtruth_std_m: float | GroundTruthError) -> dict[str, Any]:
     """``summary.json``'s ``calibration``: of the localized queries with a covariance, the
     fraction whose position error lies inside the 95 % ellipsoid (``nees`` <= 7.815),
     the median normalised error (2.37 when calibrated) and the ground truth's error
-    assumed."""
+    allowed for: ``groundtruth_std_m`` (one figure, assumed or measured) or
+    ``groundtruth_error`` (measured by baseline, ``GroundTruthError.to_dict``)."""
     v = as_float(nees)
     v = v[np.isfinite(v)]
+    by_baseline = isinstance(groundtruth_std_m, GroundTruthError)
     return {"n": int(len(v)),
             "inside_95": fraction(int((v <= CHI2_3DOF_95).sum()), len(v)),
             "nees_median": float(np.median(v)) if len(v) else None,
-            "groundtruth_std_m": groundtruth_std_m}
+            "groundtruth_std_m": None if by_baseline else groundtruth_std_m,
+            "groundtruth_error": groundtruth_std_m.to_dict() if by_baseline else None}
 
 
 def summarize_queries(

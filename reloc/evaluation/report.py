@@ -276,6 +276,19 @@ def plot_latency(result: EvaluationResult, path: Path) -> None:
     fig.savefig(path)
 
 
+def _groundtruth_allowance(cal: dict[str, Any]) -> str:
+    """How the calibration allowed for the ground truth's own error, in one sentence."""
+    by = cal.get("groundtruth_error")
+    if by:
+        steps = ", ".join(f"{_f(s, '.1f', 1000.0)} mm at {_f(d, '.0f', 100.0)} cm"
+                          for d, s in zip(by["baseline_m"], by["std_m"], strict=True))
+        return ("Measured against this folder's ground truth, its relative error between a "
+                "query and its nearest mapped view taken as measured by baseline "
+                f"({by['source']}): {steps} per axis.")
+    return ("Measured against this folder's ground truth, its own error taken as "
+            f"{_f(cal['groundtruth_std_m'], '.1f', 1000.0, ' mm')} per axis.")
+
+
 def plot_calibration(result: EvaluationResult, path: Path) -> None:
     """Cumulative fraction of the localized queries' normalised position errors
     (``QueryRecord.position_nees``) beside chi-square with 3 degrees of freedom, the
@@ -398,8 +411,7 @@ def report_markdown(result: EvaluationResult, plots: bool = True) -> str:
             f"{_pct(cal['inside_95'])} of {cal['n']} localized queries have their position "
             "error inside the 95 % ellipsoid of their covariance (93-97 % when calibrated); "
             f"median normalised error {_f(cal['nees_median'])} (2.37 when calibrated). "
-            f"Measured against this folder's ground truth, its own error taken as "
-            f"{_f(cal['groundtruth_std_m'], '.1f', 1000.0, ' mm')} per axis.",
+            + _groundtruth_allowance(cal),
             "",
         ]
         if plots:
