@@ -150,7 +150,8 @@ def _protocol_rows(results: Results, protocol: str, mode: str | None) -> list[di
 PROTOCOL_SPLITS = {
     "revisit": ("map the first half of the recording by time, query every frame of the second half "
                 "(7-Scenes: the first 125 of its 250 shared frames)"),
-    "sparse": "map every N-th frame (N = 10, 20, 30), query all the others",
+    "sparse": ("map every N-th frame with depth and a pose (N = 10, 20, 30; 7-Scenes: 10), query "
+               "all the others"),
     "wide": ("wide baseline: of the recording's keyframes (fr3_teddy: 15° apart, fr1_xyz: 1 s "
              "apart) map every other one, query the others"),
     "interleaved": ("hold out every 5th frame, at each of the 5 offsets: "

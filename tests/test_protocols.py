@@ -36,8 +36,9 @@ def _eval(seq_dir, map_path, negatives=None, **config):
 # OpenCV's detector instead of the grid 97.7 %), within 2 cm/2 deg 90.2 % (85.0 %, 82.0 %),
 # median 0.91 cm (1.02, 1.11); fr3 revisit within 5 cm/5 deg 52 % (one view 20 %, OpenCV's
 # detector 38 %, the old 4 m depth cap 36 %), false accepts 0 (no covariance gate: 3, OpenCV's
-# detector: 3); fr1 sparse (stride 20) within 2 cm/2 deg 91.6 % (one view 86.5 %, OpenCV's
-# detector 88.0 %). Each floor lies 3 or more queries from both sides.
+# detector: 3); fr1 sparse (stride 20) within 2 cm/2 deg 92.4 % (one view 86.1 %; OpenCV's
+# detector 91.6 %, too close to guard here: the revisit floors guard it). Each floor lies 3 or
+# more queries from both sides.
 FR1_REVISIT_WITHIN_5CM = 0.99
 FR1_REVISIT_WITHIN_2CM = 0.88
 FR1_REVISIT_MEDIAN_M = 0.0097
