@@ -391,3 +391,16 @@ def test_groundtruth_file_posing_nothing(mini, mini_map, tmp_path):
     res = run_cli("evaluate", mini.root, "--map", mini_map, "-o", tmp_path / "rep",
                   "--groundtruth", other)
     assert_one_line_error(res, f"{other} poses no frame of this folder")
+
+
+def test_groundtruth_error_from_too_few_frames(mini, mini_map, tmp_path):
+    """A second ground truth that poses two of the frames cannot measure an error: one
+    line naming the file, no report."""
+    _, names, poses = _frame_poses(mini)
+    other = tmp_path / "two.txt"
+    other.write_text("".join(_names_row(n, p, focal=False) + "\n"
+                             for n, p in zip(names[:2], poses[:2], strict=True)))
+    res = run_cli("evaluate", mini.root, "--map", mini_map, "-o", tmp_path / "rep",
+                  "--groundtruth-error-from", other)
+    assert_one_line_error(res, f"{other}: fewer than 3 frames posed by both ground truths")
+    assert not (tmp_path / "rep").exists()
