@@ -130,20 +130,27 @@ def test_summarize_queries_length_mismatch():
                                   recall_hit=[True], timings_ms=[{}])
 
 
+def _two_groundtruths(seed: int, n: int, step_m: float):
+    """A random-walk trajectory (n camera centres, steps of ``step_m`` per axis) and two
+    ground truths of it, each with 1 cm of independent noise per axis, the second in
+    another world frame (rotated 40 degrees, moved 3 m): (path, R, a, b)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    path = np.cumsum(rng.normal(0, step_m, (n, 3)), axis=0)
+    R = Rotation.from_rotvec([0.2, -0.5, 0.5]).as_matrix()
+    a = path + rng.normal(0, 0.01, (n, 3))
+    b = (path + rng.normal(0, 0.01, (n, 3))) @ R.T + [3.0, -1.0, 0.5]
+    return path, R, a, b
+
+
 def test_groundtruth_disagreement_measures_each_ground_truths_error():
     """Two ground truths of one trajectory, in different world frames (rotated 40 degrees
     and moved 3 m), each with 1 cm of independent noise per axis: the disagreement gives
     1 cm each (the world frames are aligned away); a 5 % scale error in one is not."""
-    from scipy.spatial.transform import Rotation
-
     from reloc.evaluation.metrics import groundtruth_disagreement_std_m
 
-    rng = np.random.default_rng(3)
-    n = 400
-    path = np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)
-    R = Rotation.from_rotvec([0.2, -0.5, 0.5]).as_matrix()
-    a = path + rng.normal(0, 0.01, (n, 3))
-    b = (path + rng.normal(0, 0.01, (n, 3))) @ R.T + [3.0, -1.0, 0.5]
+    _, _, a, b = _two_groundtruths(seed=3, n=400, step_m=0.05)
     assert groundtruth_disagreement_std_m(a, b) == pytest.approx(0.01, rel=0.08)
     scaled = groundtruth_disagreement_std_m(a, 1.05 * b)
     assert scaled > 0.015  # (the scale error stays in the difference)
@@ -157,16 +164,9 @@ def test_groundtruth_error_by_baseline():
     """The same two ground truths, pairs of frames binned by baseline: independent 1 cm
     noise per frame gives each a relative error of 1 cm x sqrt(2) at every baseline (two
     frames' errors); a 5 % scale error in one grows with the baseline."""
-    from scipy.spatial.transform import Rotation
-
     from reloc.evaluation.metrics import GroundTruthError, groundtruth_error_by_baseline
 
-    rng = np.random.default_rng(4)
-    n = 600
-    path = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0)
-    R = Rotation.from_rotvec([0.2, -0.5, 0.5]).as_matrix()
-    a = path + rng.normal(0, 0.01, (n, 3))
-    b = (path + rng.normal(0, 0.01, (n, 3))) @ R.T + [3.0, -1.0, 0.5]
+    path, R, a, b = _two_groundtruths(seed=4, n=600, step_m=0.02)
     err = groundtruth_error_by_baseline(a, b)
     assert isinstance(err, GroundTruthError) and len(err.baseline_m) >= 5
     assert np.all(np.diff(err.baseline_m) > 0) and min(err.n_pairs) >= 10
